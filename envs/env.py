@@ -1,0 +1,129 @@
+"""A D'Claw task as a pure, unbatched, reset-free environment.
+
+`reset(key)` gives the training start, `reset_to(key, object_state)` an evaluation start, and
+`step(state, action)` one 0.1 s control step; `step` never resets. Batching is `jax.vmap` at the
+caller. Observations hold only what a robot has on board: `claw_qpos` and `last_action` (the
+renderer adds `pixels`); the object's state goes to `metrics`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs import dclaw, physics
+from envs.scene import FAST, PhysicsOptions, build_model
+from envs.task import Task
+
+
+@struct.dataclass
+class PhysicsState:
+    qpos: jax.Array
+    qvel: jax.Array
+
+
+@struct.dataclass
+class State:
+    physics: PhysicsState
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """What `envs.load(name, **overrides)` may override.
+
+    physics: "mjx", "c" or "auto" (picks by device and `num_envs`, see `envs.physics`).
+    num_envs: how many copies the caller will vmap; only `auto` reads it.
+    options: the physics resolution (`envs.scene.FAST` unless you pass another PhysicsOptions).
+    num_threads: host threads of the C engine (default: all cores).
+    """
+
+    physics: str = "auto"
+    num_envs: int = 1
+    options: PhysicsOptions = FAST
+    num_threads: int | None = None
+
+    def __post_init__(self):
+        physics.choose_engine(self.physics, self.num_envs, "cpu")  # validates the name
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        if not isinstance(self.options, PhysicsOptions):
+            raise TypeError(
+                f"options must be an envs.scene.PhysicsOptions, got {type(self.options).__name__}"
+            )
+
+
+class Env:
+    action_size = dclaw.NUM_JOINTS
+
+    def __init__(self, task: Task, config: EnvConfig = EnvConfig()):
+        self.task, self.config = task, config
+        self.mj_model = build_model(task.scene, config.options)
+        self.engine, self._physics_step = physics.make_physics_step(
+            self.mj_model, config.options.substeps, config.physics, config.num_envs, config.num_threads
+        )
+        self.eval_starts = task.eval_starts
+
+    @property
+    def name(self) -> str:
+        return self.task.name
+
+    def reset(self, key: jax.Array) -> State:
+        """The training start: the claw in its reset pose, the object at its default pose."""
+        return self.reset_to(key, jnp.asarray(self.task.initial_object_state))
+
+    def reset_to(self, key: jax.Array, object_state: jax.Array) -> State:
+        """The claw in its reset pose, at rest, and the object at `object_state` (a row of eval_starts)."""
+        object_state = jnp.asarray(object_state, jnp.float32)
+        if object_state.shape != (self.task.object_state_size,):
+            raise ValueError(
+                f"{self.name}: object_state must have shape ({self.task.object_state_size},), "
+                f"got {object_state.shape}"
+            )
+        qpos = jnp.concatenate([jnp.asarray(dclaw.RESET_POSE), self.task.object_qpos(object_state)])
+        qvel = jnp.zeros(self.mj_model.nv, jnp.float32)
+        zero_action = jnp.zeros(self.action_size, jnp.float32)
+        info = {"rng": key, "steps": jnp.zeros((), jnp.int32)}
+        return self._state(PhysicsState(qpos, qvel), zero_action, jnp.zeros((), bool), info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step (0.1 s). Never resets: reset-free learning is the default."""
+        self._check_action(action)
+        qpos = state.physics.qpos
+        ctrl, clean_action, non_finite = dclaw.action_to_ctrl(action, qpos[: dclaw.NUM_JOINTS])
+        new_qpos, new_qvel = self._physics_step(qpos, state.physics.qvel, ctrl)
+        info = {**state.info, "steps": state.info["steps"] + 1}
+        return self._state(PhysicsState(new_qpos, new_qvel), clean_action, non_finite, info)
+
+    def _check_action(self, action: jax.Array) -> None:
+        if not hasattr(action, "shape") or action.shape != (self.action_size,):
+            raise ValueError(
+                f"{self.name}: action must have shape ({self.action_size},) (vmap the env for batches), "
+                f"got {getattr(action, 'shape', type(action).__name__)}"
+            )
+        if not jnp.issubdtype(action.dtype, jnp.floating):
+            raise TypeError(f"{self.name}: action must be a float array in [-1, 1], got dtype {action.dtype}")
+
+    def _state(self, phys: PhysicsState, last_action, non_finite, info) -> State:
+        claw_qpos = phys.qpos[: dclaw.NUM_JOINTS]
+        object_qpos = phys.qpos[dclaw.NUM_JOINTS :]
+        measures = self.task.measures(object_qpos)
+        state_obs = jnp.concatenate([claw_qpos, last_action, self.task.state_features(object_qpos)])
+        metrics = {
+            **measures,
+            "state_obs": state_obs,
+            "nan_action": non_finite,
+            "physics_diverged": ~(jnp.all(jnp.isfinite(phys.qpos)) & jnp.all(jnp.isfinite(phys.qvel))),
+        }
+        obs = {"claw_qpos": claw_qpos, "last_action": last_action}
+        return State(physics=phys, obs=obs, reward=measures["true_reward"], metrics=metrics, info=info)
+
+    @property
+    def state_obs_size(self) -> int:
+        return jax.eval_shape(self.reset, jax.random.key(0)).metrics["state_obs"].shape[0]

@@ -1,0 +1,121 @@
+"""Two physics engines behind one pure function: (qpos, qvel, ctrl) -> (qpos, qvel) for a control step.
+
+* `mjx`: MuJoCo MJX, traced into the caller's XLA program; fast for large batches on a GPU.
+* `c`: MuJoCo's C engine on host threads (`mujoco.rollout`), reached through `jax.pure_callback`,
+  so it still runs under jit, vmap and scan, from CPU or GPU programs. Small batches are its
+  regime: MJX pays a fixed latency per substep whatever the batch, and on a CPU it is far slower
+  than the C engine at every batch size.
+
+The physics state carried between control steps is (qpos, qvel) alone, in float32 for both
+engines; each control step starts the solver cold, so the two engines see the same inputs.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx, rollout
+
+PhysicsStep = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+ENGINES = ("mjx", "c", "auto")
+
+# Smallest batch at which MJX beats the C engine on all host threads, per accelerator platform,
+# from `python -m benchmarks.env_throughput` (see that module's docstring for the runs). On a CPU
+# the C engine wins at every batch size, so `auto` never picks MJX there.
+MJX_CROSSOVER_BATCH = {"gpu": 1024, "cuda": 1024}
+
+
+def choose_engine(engine: str, num_envs: int, platform: str | None = None) -> str:
+    if engine not in ENGINES:
+        raise ValueError(f"unknown physics engine {engine!r}; choose one of {ENGINES}")
+    if engine != "auto":
+        return engine
+    platform = platform or jax.default_backend()
+    crossover = MJX_CROSSOVER_BATCH.get(platform, math.inf)
+    return "mjx" if num_envs >= crossover else "c"
+
+
+def make_mjx_step(model: mujoco.MjModel, substeps: int) -> PhysicsStep:
+    mjx_model = mjx.put_model(model)
+
+    def step(qpos, qvel, ctrl):
+        data = mjx.make_data(mjx_model).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
+        data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(mjx_model, d), data)
+        return data.qpos, data.qvel
+
+    return step
+
+
+class _HostStepper:
+    """Steps a batch of states with `mujoco.rollout`: in the calling thread for small batches,
+    else on a persistent pool with one MjData per thread."""
+
+    def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int):
+        full_physics = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+        if mujoco.mj_stateSize(model, full_physics) != 1 + model.nq + model.nv:
+            raise ValueError("the C engine carries (time, qpos, qvel) only; this model has more state")
+        self.model, self.substeps = model, substeps
+        self.num_threads = num_threads
+        self.serial = rollout.Rollout(nthread=0)
+        self.pool = rollout.Rollout(nthread=num_threads) if num_threads > 1 else self.serial
+        self.datas = [mujoco.MjData(model) for _ in range(max(1, num_threads))]
+        self.lock = threading.Lock()  # the MjData are shared by all calls
+
+    def __call__(self, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray):
+        qpos, qvel, ctrl = (np.asarray(x, np.float64) for x in (qpos, qvel, ctrl))
+        m, batch_shape = self.model, qpos.shape[:-1]
+        batch = int(np.prod(batch_shape))
+        state0 = np.zeros((batch, 1 + m.nq + m.nv))  # mjSTATE_FULLPHYSICS: time, qpos, qvel
+        state0[:, 1 : 1 + m.nq] = qpos.reshape(batch, m.nq)
+        state0[:, 1 + m.nq :] = qvel.reshape(batch, m.nv)
+        control = np.repeat(ctrl.reshape(batch, 1, m.nu), self.substeps, axis=1)
+        trajectory = np.empty((batch, self.substeps, state0.shape[1]))
+        sensordata = np.empty((batch, self.substeps, m.nsensordata))
+        threaded = batch >= 2 * self.num_threads > 2
+        runner, datas = (self.pool, self.datas) if threaded else (self.serial, self.datas[:1])
+        with self.lock:
+            runner.rollout(
+                [m] * batch,
+                datas,
+                state0,
+                control,
+                skip_checks=True,
+                nstep=self.substeps,
+                state=trajectory,
+                sensordata=sensordata,
+                control_spec=mujoco.mjtState.mjSTATE_CTRL.value,
+            )
+        final = trajectory[:, -1]
+        new_qpos = final[:, 1 : 1 + m.nq].reshape(*batch_shape, m.nq).astype(np.float32)
+        new_qvel = final[:, 1 + m.nq :].reshape(*batch_shape, m.nv).astype(np.float32)
+        return new_qpos, new_qvel
+
+
+def make_c_step(model: mujoco.MjModel, substeps: int, num_threads: int | None = None) -> PhysicsStep:
+    stepper = _HostStepper(model, substeps, num_threads or os.cpu_count() or 1)
+
+    def step(qpos, qvel, ctrl):
+        shapes = (
+            jax.ShapeDtypeStruct(qpos.shape, jnp.float32),
+            jax.ShapeDtypeStruct(qvel.shape, jnp.float32),
+        )
+        return jax.pure_callback(stepper, shapes, qpos, qvel, ctrl, vmap_method="broadcast_all")
+
+    return step
+
+
+def make_physics_step(
+    model: mujoco.MjModel, substeps: int, engine: str, num_envs: int, num_threads: int | None = None
+) -> tuple[str, PhysicsStep]:
+    """The engine `engine` resolves to (see `choose_engine`) and its control-step function."""
+    chosen = choose_engine(engine, num_envs)
+    if chosen == "mjx":
+        return chosen, make_mjx_step(model, substeps)
+    return chosen, make_c_step(model, substeps, num_threads)

@@ -1,0 +1,90 @@
+"""Assembling a task's MJCF: physics options, the claw, the task's objects and its contact pairs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+
+from envs import dclaw
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsOptions:
+    """How finely one 0.1 s control step is simulated.
+
+    `REFERENCE` is the authors' setting (0.0025 s x 40 substeps, Newton, 50 iterations, elliptic
+    cones). `FAST` is what the environments run; `tests/test_physics_fidelity.py` and
+    `benchmarks/physics_fidelity.py` show its object trajectories stay close to the reference.
+    """
+
+    timestep: float
+    substeps: int
+    iterations: int
+    ls_iterations: int
+    tolerance: float
+    condim: int
+    cone: str = "elliptic"
+
+    def __post_init__(self):
+        period = self.timestep * self.substeps
+        if abs(period - dclaw.CONTROL_PERIOD) > 1e-9:
+            raise ValueError(f"timestep x substeps must be {dclaw.CONTROL_PERIOD} s, got {period} s")
+
+
+REFERENCE = PhysicsOptions(
+    timestep=0.0025, substeps=40, iterations=50, ls_iterations=50, tolerance=1e-10, condim=4
+)
+FAST = PhysicsOptions(timestep=0.01, substeps=10, iterations=4, ls_iterations=8, tolerance=1e-8, condim=3)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+    """What a task adds to the claw: bodies in the world, and the geom pairs that may touch."""
+
+    mount_pos: tuple[float, float, float]
+    mount_yaw: float
+    world_xml: str
+    pairs: tuple[tuple[str, str], ...]
+
+
+def claw_object_pairs(object_geoms: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+    return tuple((c, o) for c in dclaw.collision_geoms() for o in object_geoms)
+
+
+def scene_xml(spec: SceneSpec, options: PhysicsOptions) -> str:
+    claw_body, actuators = dclaw.claw_xml(spec.mount_pos, spec.mount_yaw)
+    return f"""
+<mujoco model="dclaw">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{options.timestep}" iterations="{options.iterations}"
+          ls_iterations="{options.ls_iterations}" tolerance="{options.tolerance}"
+          solver="Newton" cone="{options.cone}" jacobian="dense"/>
+  <default>
+    <geom contype="0" conaffinity="0"/>
+    <joint damping="0.1" armature="0.001"/>
+  </default>
+  <visual><global offwidth="256" offheight="256"/></visual>
+  <worldbody>
+    <light directional="true" pos="0 0 1" dir="0 0 -1"/>{claw_body}{spec.world_xml}
+  </worldbody>
+  <actuator>
+    {actuators}
+  </actuator>
+</mujoco>"""
+
+
+def build_model(spec: SceneSpec, options: PhysicsOptions) -> mujoco.MjModel:
+    """Compiles the scene; every contact comes from an explicit pair of `spec.pairs`.
+
+    An explicit pair does not inherit its geoms' friction in MuJoCo, so each pair gets the
+    element-wise maximum of its two geoms' coefficients, MuJoCo's own rule for contacts it finds.
+    """
+    mj_spec = mujoco.MjSpec.from_string(scene_xml(spec, options))
+    for a, b in spec.pairs:
+        fa, fb = mj_spec.geom(a).friction, mj_spec.geom(b).friction
+        slide, torsion, roll = (max(x, y) for x, y in zip(fa, fb))
+        mj_spec.add_pair(
+            geomname1=a, geomname2=b, condim=options.condim, friction=[slide, slide, torsion, roll, roll]
+        )
+    return mj_spec.compile()

@@ -1,0 +1,81 @@
+"""Valve rotation: turn a three-pronged valve on a free hinge to -pi/2 from any angle."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.scene import SceneSpec, claw_object_pairs
+from envs.task import Camera, Task, angle_distance
+
+GOAL_ANGLE = -math.pi / 2
+SUCCESS_ANGLE = math.radians(15)
+PRONG_COLOURS = ("0.85 0.15 0.15 1", "0.15 0.7 0.2 1", "0.15 0.3 0.85 1")
+PRONGS = tuple(f"valve_prong{i}" for i in range(3))
+
+
+def _prong(i: int) -> str:
+    angle = 2 * math.pi * i / 3
+    c, s = math.cos(angle), math.sin(angle)
+    # A horizontal capsule pointing radially out from the hinge axis.
+    return (
+        f'<geom name="{PRONGS[i]}" type="capsule" size="0.021 0.035" pos="{0.038 * c:.5f} {0.038 * s:.5f} 0.054" '
+        f'zaxis="{c:.5f} {s:.5f} 0" mass="0.13" friction="0.2 0.005 0.0001" rgba="{PRONG_COLOURS[i]}"/>'
+    )
+
+
+WORLD = f"""
+    <geom name="floor" type="plane" size="0.4 0.4 0.01" rgba="0.55 0.5 0.45 1"/>
+    <geom name="valve_stand" type="box" size="0.03 0.03 0.024" pos="0 0 0.024" rgba="0.25 0.25 0.28 1"/>
+    <body name="valve" pos="0 0 0.0481">
+      <joint name="valve" type="hinge" axis="0 0 1" damping="0.02" armature="0.001"/>
+      <geom name="valve_hub" type="capsule" size="0.02 0.0075" pos="0 0 0.054" mass="0.086"
+            friction="0.2 0.005 0.0001" rgba="0.9 0.9 0.9 1"/>
+      {"".join(_prong(i) for i in range(3))}
+    </body>"""
+
+SCENE = SceneSpec(
+    mount_pos=(0.009, 0.0, 0.335),
+    mount_yaw=0.0,
+    world_xml=WORLD,
+    pairs=claw_object_pairs((*PRONGS, "valve_hub")),
+)
+
+
+def measures(object_qpos: jax.Array) -> dict[str, jax.Array]:
+    """True reward -log|dtheta| (paper, App. C; 1e-10 keeps it finite as in the authors' code)."""
+    angle = object_qpos[0]
+    distance = angle_distance(angle, GOAL_ANGLE)
+    return {
+        "object_angle": angle,
+        "true_reward": -jnp.log(distance + 1e-10),
+        "eval_measure": distance,
+        "success": distance < SUCCESS_ANGLE,
+    }
+
+
+def state_features(object_qpos: jax.Array) -> jax.Array:
+    return jnp.stack([jnp.cos(object_qpos[0]), jnp.sin(object_qpos[0])])
+
+
+def sample_start(key: jax.Array) -> jax.Array:
+    return jax.random.uniform(key, (1,), minval=-math.pi, maxval=math.pi)
+
+
+TASK = Task(
+    name="valve",
+    scene=SCENE,
+    camera=Camera(lookat=(0.02, 0.004, 0.09), distance=0.30, azimuth=180.0, elevation=-50.0),
+    goal=np.array([GOAL_ANGLE], np.float32),
+    initial_object_state=np.zeros(1, np.float32),
+    # Eight angles 45 degrees apart, the goal among them (paper, App. C).
+    eval_starts=np.linspace(-math.pi, math.pi, 8, endpoint=False, dtype=np.float32)[:, None],
+    object_qpos=lambda state: state,
+    measures=measures,
+    state_features=state_features,
+    sample_start=sample_start,
+    horizon=50,
+)
