@@ -11,11 +11,17 @@ from envs import dclaw
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsOptions:
-    """How finely one 0.1 s control step is simulated.
+    """How finely one 0.1 s control step is simulated, and how stiff contacts are.
 
-    `REFERENCE` is the authors' setting (0.0025 s x 40 substeps, Newton, 50 iterations, elliptic
-    cones). `FAST` is what the environments run; `tests/test_physics_fidelity.py` and
-    `benchmarks/physics_fidelity.py` show its object trajectories stay close to the reference.
+    `REFERENCE` is the authors' resolution (0.0025 s x 40 substeps, Newton with 50 iterations,
+    elliptic cones, condim 4). `FAST` is what the environments run. `benchmarks/physics_fidelity.py`
+    measured the choice: every timestep of 0.005 s or more turned the valve 25-65 % further per
+    gait cycle than the reference, whatever the solver settings, and 4 solver iterations let the
+    free object drift from the reference within one gait cycle; 8 iterations at 0.0025 s track the
+    reference to within its own sensitivity to a 1 mm start perturbation on all three tasks.
+
+    Contacts use a 5 ms time constant instead of MuJoCo's default 20 ms in both: with the default,
+    a fingertip driven by its servo sank 3-4 mm into the prongs and beads.
     """
 
     timestep: float
@@ -23,19 +29,20 @@ class PhysicsOptions:
     iterations: int
     ls_iterations: int
     tolerance: float
-    condim: int
+    condim: int = 4
     cone: str = "elliptic"
+    contact_timeconst: float = 0.005
 
     def __post_init__(self):
         period = self.timestep * self.substeps
         if abs(period - dclaw.CONTROL_PERIOD) > 1e-9:
             raise ValueError(f"timestep x substeps must be {dclaw.CONTROL_PERIOD} s, got {period} s")
+        if self.contact_timeconst < 2 * self.timestep:
+            raise ValueError("contact_timeconst must be at least twice the timestep, or MuJoCo overrides it")
 
 
-REFERENCE = PhysicsOptions(
-    timestep=0.0025, substeps=40, iterations=50, ls_iterations=50, tolerance=1e-10, condim=4
-)
-FAST = PhysicsOptions(timestep=0.01, substeps=10, iterations=4, ls_iterations=8, tolerance=1e-8, condim=3)
+REFERENCE = PhysicsOptions(timestep=0.0025, substeps=40, iterations=50, ls_iterations=50, tolerance=1e-10)
+FAST = PhysicsOptions(timestep=0.0025, substeps=40, iterations=8, ls_iterations=16, tolerance=1e-8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +92,10 @@ def build_model(spec: SceneSpec, options: PhysicsOptions) -> mujoco.MjModel:
         fa, fb = mj_spec.geom(a).friction, mj_spec.geom(b).friction
         slide, torsion, roll = (max(x, y) for x, y in zip(fa, fb))
         mj_spec.add_pair(
-            geomname1=a, geomname2=b, condim=options.condim, friction=[slide, slide, torsion, roll, roll]
+            geomname1=a,
+            geomname2=b,
+            condim=options.condim,
+            friction=[slide, slide, torsion, roll, roll],
+            solref=[options.contact_timeconst, 1.0],
         )
     return mj_spec.compile()
