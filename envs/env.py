@@ -95,6 +95,7 @@ class Env:
     def step(self, state: State, action: jax.Array) -> State:
         """One control step (0.1 s). Never resets: reset-free learning is the default."""
         self._check_action(action)
+        action = jnp.asarray(action, jnp.float32)  # also drops a weak type, which would retrace the next call
         qpos = state.physics.qpos
         ctrl, clean_action, non_finite = dclaw.action_to_ctrl(action, qpos[: dclaw.NUM_JOINTS])
         new_qpos, new_qvel = self._physics_step(qpos, state.physics.qvel, ctrl)

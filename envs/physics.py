@@ -26,10 +26,11 @@ from mujoco import mjx, rollout
 PhysicsStep = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 ENGINES = ("mjx", "c", "auto")
 
-# Smallest batch at which MJX beats the C engine on all host threads, per accelerator platform,
-# from `python -m benchmarks.env_throughput` (see that module's docstring for the runs). On a CPU
+# Smallest batch at which MJX beats the C engine on all 16 host threads of a GPU machine, from
+# `python -m benchmarks.env_throughput` on an H200 host: at 4096 envs MJX led on beads (41k vs 33k
+# control steps/s) and trailed on the valve (35k vs 43k) and the free object (4k vs 19k). On a CPU
 # the C engine wins at every batch size, so `auto` never picks MJX there.
-MJX_CROSSOVER_BATCH = {"gpu": 1024, "cuda": 1024}
+MJX_CROSSOVER_BATCH = {"gpu": 4096}
 
 
 def choose_engine(engine: str, num_envs: int, platform: str | None = None) -> str:
@@ -54,8 +55,8 @@ def make_mjx_step(model: mujoco.MjModel, substeps: int) -> PhysicsStep:
 
 
 class _HostStepper:
-    """Steps a batch of states with `mujoco.rollout`: in the calling thread for small batches,
-    else on a persistent pool with one MjData per thread."""
+    """Steps a batch of states with `mujoco.rollout` on a persistent thread pool, one MjData per
+    thread (the calling thread alone for a single state)."""
 
     def __init__(self, model: mujoco.MjModel, substeps: int, num_threads: int):
         full_physics = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
@@ -78,8 +79,9 @@ class _HostStepper:
         control = np.repeat(ctrl.reshape(batch, 1, m.nu), self.substeps, axis=1)
         trajectory = np.empty((batch, self.substeps, state0.shape[1]))
         sensordata = np.empty((batch, self.substeps, m.nsensordata))
-        threaded = batch >= 2 * self.num_threads > 2
-        runner, datas = (self.pool, self.datas) if threaded else (self.serial, self.datas[:1])
+        threads = min(batch, self.num_threads)
+        runner = self.pool if threads > 1 else self.serial
+        datas = self.datas[: max(1, threads)]
         with self.lock:
             runner.rollout(
                 [m] * batch,

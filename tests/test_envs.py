@@ -1,0 +1,224 @@
+"""The D'Claw tasks as pure, jit/vmap/scan-able, reset-free environments."""
+
+from importlib import metadata
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import dclaw, free_object, scripted
+from envs.wrappers import Episodic
+
+TASK_NAMES = list(envs.TASKS)
+OBJECT_STATE_SIZE = {"valve": 1, "beads": 4, "free_object": 3}
+STATE_OBS_SIZE = {"valve": 20, "beads": 22, "free_object": 22}
+NUM_EVAL_STARTS = {"valve": 8, "beads": 8, "free_object": 15}
+
+
+@pytest.fixture(scope="module", params=TASK_NAMES)
+def env(request):
+    return envs.load(request.param, physics="c")
+
+
+def rollout(env, state, actions):
+    """Scan `actions` (steps, ..., 9) through `env`, vmapped over any leading batch axis of state."""
+    step = env.step
+    for _ in range(actions.ndim - 2):
+        step = jax.vmap(step)
+    return jax.lax.scan(lambda s, a: (step(s, a), s), state, actions)
+
+
+def test_mujoco_and_mjx_are_a_matching_pair():
+    assert metadata.version("mujoco") == metadata.version("mujoco-mjx") == mujoco.__version__
+
+
+def test_declared_shapes_and_dtypes(env):
+    state = jax.jit(env.reset)(jax.random.key(0))
+    state = jax.jit(env.step)(state, jnp.zeros(9))
+    assert state.obs["claw_qpos"].shape == (9,) and state.obs["claw_qpos"].dtype == jnp.float32
+    assert state.obs["last_action"].shape == (9,) and state.obs["last_action"].dtype == jnp.float32
+    assert state.metrics["state_obs"].shape == (STATE_OBS_SIZE[env.name],) == (env.state_obs_size,)
+    assert state.reward.shape == () and state.metrics["success"].dtype == jnp.bool_
+    assert env.task.object_state_size == OBJECT_STATE_SIZE[env.name]
+    assert state.physics.qpos.shape == (env.mj_model.nq,) and state.physics.qvel.shape == (env.mj_model.nv,)
+    assert set(state.obs) == {"claw_qpos", "last_action"}, "object state must never enter the observation"
+
+
+def object_in_bounds(name, object_qpos):
+    if name == "valve":
+        return np.all(np.isfinite(object_qpos))
+    if name == "beads":
+        centres = object_qpos + np.asarray(envs.beads.NOMINAL_X)
+        return np.all(np.abs(centres) <= envs.beads.CENTRE_LIMIT + 0.003)
+    inside = np.abs(object_qpos[..., :2]) <= free_object.WALL_FACE
+    return np.all(inside) and np.all((object_qpos[..., 2] > 0) & (object_qpos[..., 2] < 0.3))
+
+
+def test_two_thousand_random_steps_stay_finite_and_in_bounds(env):
+    batch, steps = 8, 2000
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), batch))
+    actions = jax.random.uniform(jax.random.key(1), (steps, batch, 9), minval=-1, maxval=1)
+    final, trajectory = jax.jit(lambda s, a: rollout(env, s, a))(states, actions)
+    qpos = np.asarray(trajectory.physics.qpos)
+    assert np.all(np.isfinite(qpos)) and np.all(np.isfinite(np.asarray(trajectory.physics.qvel)))
+    assert not np.any(np.asarray(trajectory.metrics["physics_diverged"]))
+    assert object_in_bounds(env.name, qpos[..., dclaw.NUM_JOINTS :])
+    # Reset-free: the env never goes back to its start on its own.
+    assert np.all(np.asarray(final.info["steps"]) == steps)
+
+
+def test_same_key_same_trajectory(env):
+    actions = jax.random.uniform(jax.random.key(2), (30, 9), minval=-1, maxval=1)
+    run = jax.jit(lambda key: rollout(env, env.reset(key), actions)[0].physics.qpos)
+    np.testing.assert_array_equal(run(jax.random.key(3)), run(jax.random.key(3)))
+
+
+def test_rate_limit_moves_each_target_at_most_0_15_rad_per_step():
+    qpos = jnp.asarray(dclaw.RESET_POSE)
+    ctrl, clean, non_finite = dclaw.action_to_ctrl(jnp.ones(9), qpos)
+    np.testing.assert_allclose(np.abs(ctrl - qpos), np.full(9, 0.15), atol=1e-6)
+    assert not non_finite and np.all(clean == 1)
+    small = jnp.asarray(dclaw.RESET_POSE / dclaw.COMMAND_HALF_RANGE) + 0.01
+    ctrl, _, _ = dclaw.action_to_ctrl(small, qpos)
+    np.testing.assert_allclose(ctrl, small * dclaw.COMMAND_HALF_RANGE, atol=1e-6)
+
+
+def test_joints_follow_the_rate_limited_servos(env):
+    actions = jnp.tile(jnp.array([1.0, 1.0, -1.0] * 3), (30, 1))
+    _, trajectory = jax.jit(lambda s: rollout(env, s, actions))(env.reset(jax.random.key(0)))
+    claw = np.asarray(trajectory.obs["claw_qpos"])
+    assert np.abs(np.diff(claw, axis=0)).max() <= 0.2  # 0.15 rad targets plus servo overshoot
+
+
+def test_non_finite_actions_never_reach_the_actuators(env):
+    state = env.reset(jax.random.key(0))
+    bad = jnp.array([jnp.nan, jnp.inf, -jnp.inf, 0.5, 0, 0, 0, 0, 0], jnp.float32)
+    after = jax.jit(env.step)(state, bad)
+    assert after.metrics["nan_action"]
+    assert np.all(np.isfinite(np.asarray(after.physics.qpos)))
+    np.testing.assert_array_equal(after.obs["last_action"], jnp.array([0, 0, 0, 0.5, 0, 0, 0, 0, 0]))
+    assert not jax.jit(env.step)(state, jnp.zeros(9)).metrics["nan_action"]
+
+
+def scripted_travel(env, steps=120):
+    start = env.reset(jax.random.key(0))
+    final, _ = jax.jit(lambda s: rollout(env, s, jnp.asarray(scripted.finger_sweep(steps))))(start)
+    return np.asarray(final.physics.qpos - start.physics.qpos)[dclaw.NUM_JOINTS :]
+
+
+def test_scripted_sweep_turns_the_valve():
+    assert abs(scripted_travel(envs.load("valve", physics="c"))[0]) > 0.5
+
+
+def test_scripted_sweep_moves_beads():
+    assert np.abs(scripted_travel(envs.load("beads", physics="c"))).max() > 0.01
+
+
+def test_scripted_sweep_pushes_the_free_object():
+    travel = scripted_travel(envs.load("free_object", physics="c"))
+    rotation = abs(float(free_object.yaw_of(jnp.asarray([1.0, 0, 0, 0]) + travel[3:7])))
+    assert np.linalg.norm(travel[:2]) > 0.005 or rotation > 0.2
+
+
+def test_evaluation_starts_are_valid(env):
+    starts = env.eval_starts
+    assert starts.shape == (NUM_EVAL_STARTS[env.name], OBJECT_STATE_SIZE[env.name])
+    assert np.any(np.all(np.isclose(starts, env.task.goal), axis=1)), "the goal is an evaluation start"
+    data = mujoco.MjData(env.mj_model)
+    for start in starts:
+        state = env.reset_to(jax.random.key(0), start)
+        data.qpos[:] = np.asarray(state.physics.qpos)
+        mujoco.mj_forward(env.mj_model, data)
+        assert data.ncon == 0 or data.contact.dist[: data.ncon].min() > -5e-4, f"{start} penetrates"
+        assert object_in_bounds(env.name, np.asarray(state.physics.qpos[dclaw.NUM_JOINTS :]))
+        measured = np.asarray(env.task.measures(state.physics.qpos[dclaw.NUM_JOINTS :])["eval_measure"])
+        assert np.isfinite(measured)
+
+
+def test_goal_is_success_and_measure_zero(env):
+    state = env.reset_to(jax.random.key(0), env.task.goal)
+    assert state.metrics["success"]
+    assert float(state.metrics["eval_measure"]) < 1e-5
+
+
+def test_angles_wrap_into_zero_pi():
+    env = envs.load("valve", physics="c")
+    measure = jax.vmap(lambda a: env.task.measures(a[None])["eval_measure"])
+    angles = jnp.array([-jnp.pi / 2 + 2 * jnp.pi, -jnp.pi / 2 - 4 * jnp.pi, jnp.pi / 2, 7.0])
+    np.testing.assert_allclose(measure(angles), [0, 0, np.pi, abs(np.angle(np.exp(1j * (7 + np.pi / 2))))],
+                               atol=1e-5)
+
+
+def test_bead_start_distribution_is_valid():
+    samples = np.asarray(jax.vmap(envs.beads.sample_start)(jax.random.split(jax.random.key(0), 2000)))
+    centres = samples + np.asarray(envs.beads.NOMINAL_X)
+    assert np.all(np.diff(centres, axis=1) >= 2 * envs.beads.RADIUS - 1e-6)
+    assert np.all(np.abs(centres) <= envs.beads.CENTRE_LIMIT + 1e-6)
+    assert centres[:, 0].min() < -0.095 and centres[:, 3].max() > 0.095
+
+
+def test_engines_agree_on_scripted_actions():
+    """MJX and the C engine integrate the same model; float32 contact solves drift slowly apart, so
+    the check covers 10 control steps (1 s) of the gait, to 2 mm / 0.02 rad."""
+    actions = jnp.asarray(scripted.finger_sweep(10))
+    for name in TASK_NAMES:
+        runs = []
+        for engine in ("c", "mjx"):
+            env = envs.load(name, physics=engine)
+            runs.append(jax.jit(lambda s, env=env: rollout(env, s, actions)[0].physics.qpos)(env.reset(jax.random.key(0))))
+        np.testing.assert_allclose(runs[0], runs[1], atol=2e-2, err_msg=name)
+        np.testing.assert_allclose(runs[0][dclaw.NUM_JOINTS :], runs[1][dclaw.NUM_JOINTS :], atol=2e-3, err_msg=name)
+
+
+def test_step_compiles_once():
+    env = envs.load("valve", physics="c")
+    traces = []
+
+    def counted_step(state, action):
+        traces.append(1)
+        return env.step(state, action)
+
+    step = jax.jit(counted_step)
+    state = env.reset(jax.random.key(0))
+    for i in range(3):
+        state = step(state, jnp.full(9, 0.1 * i))
+    assert len(traces) == 1
+
+
+def test_episodic_wrapper_resets_every_period():
+    env = Episodic(envs.load("free_object", physics="c"), period=5)
+    actions = jnp.asarray(scripted.finger_sweep(12))
+    _, trajectory = jax.jit(lambda s: rollout(env, s, actions))(env.reset(jax.random.key(0)))
+    after = jax.jit(lambda s: rollout(env, s, actions)[0])(env.reset(jax.random.key(0)))
+    done = np.asarray(trajectory.info["episode_done"])
+    assert done.tolist() == [False] * 5 + [True] + [False] * 4 + [True] + [False]  # after 0..11 steps
+    assert after.info["episode_done"] == np.False_
+    xy = np.asarray(trajectory.physics.qpos[:, dclaw.NUM_JOINTS : dclaw.NUM_JOINTS + 2])
+    assert np.all(np.abs(xy) <= free_object.START_RANGE + 0.02)
+    claw_after_reset = np.asarray(trajectory.physics.qpos[5, : dclaw.NUM_JOINTS])
+    np.testing.assert_allclose(claw_after_reset, dclaw.RESET_POSE, atol=1e-6)
+
+
+def test_unknown_task_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="valid tasks: valve, beads, free_object"):
+        envs.load("door")
+
+
+def test_unknown_override_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown override.*frame_skip.*valid: num_envs"):
+        envs.load("valve", frame_skip=5)
+    with pytest.raises(ValueError, match="unknown physics engine"):
+        envs.load("valve", physics="bullet")
+
+
+def test_bad_actions_fail_at_trace_time(env):
+    state = env.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match=r"action must have shape \(9,\)"):
+        jax.jit(env.step)(state, jnp.zeros(8))
+    with pytest.raises(TypeError, match="float"):
+        jax.jit(env.step)(state, jnp.zeros(9, jnp.int32))
+    with pytest.raises(ValueError, match="object_state must have shape"):
+        env.reset_to(jax.random.key(0), jnp.zeros(OBJECT_STATE_SIZE[env.name] + 1))
