@@ -168,7 +168,8 @@ def test_engines_agree_on_scripted_actions():
         runs = []
         for engine in ("c", "mjx"):
             env = envs.load(name, physics=engine)
-            runs.append(jax.jit(lambda s, env=env: rollout(env, s, actions)[0].physics.qpos)(env.reset(jax.random.key(0))))
+            final_qpos = jax.jit(lambda s, env=env: rollout(env, s, actions)[0].physics.qpos)
+            runs.append(final_qpos(env.reset(jax.random.key(0))))
         np.testing.assert_allclose(runs[0], runs[1], atol=2e-2, err_msg=name)
         np.testing.assert_allclose(runs[0][dclaw.NUM_JOINTS :], runs[1][dclaw.NUM_JOINTS :], atol=2e-3, err_msg=name)
 
