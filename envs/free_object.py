@@ -23,12 +23,19 @@ PRONGS = tuple(f"object_prong{i}" for i in range(3))
 WALLS = tuple(f"wall_{side}" for side in ("px", "nx", "py", "ny"))
 
 
+PRONG_TIPS = tuple(f"object_tip{i}" for i in range(3))
+
+
 def _prong(i: int) -> str:
     angle = 2 * math.pi * i / 3
     c, s = math.cos(angle), math.sin(angle)
+    # Only the outer end of a prong can reach a wall, and a sphere there (invisible, massless) meets
+    # a plane in one contact where the capsule needs two.
     return (
         f'<geom name="{PRONGS[i]}" type="capsule" size="0.019 0.033" pos="{0.038 * c:.5f} {0.038 * s:.5f} 0.019" '
         f'zaxis="{c:.5f} {s:.5f} 0" friction="0.2 0.005 0.0001" rgba="{PRONG_COLOURS[i]}"/>'
+        f'<geom name="{PRONG_TIPS[i]}" type="sphere" size="0.019" pos="{0.071 * c:.5f} {0.071 * s:.5f} 0.019" '
+        f'mass="0" rgba="0 0 0 0"/>'
     )
 
 
@@ -57,7 +64,9 @@ SCENE = SceneSpec(
     mount_pos=(0.01, 0.0, 0.255),
     mount_yaw=0.0,
     world_xml=WORLD,
-    pairs=claw_object_pairs(PRONGS) + tuple((p, s) for p in PRONGS for s in ("floor", *WALLS)),
+    pairs=claw_object_pairs(PRONGS)
+    + tuple((prong, "floor") for prong in PRONGS)
+    + tuple((tip, wall) for tip in PRONG_TIPS for wall in WALLS),
 )
 
 
