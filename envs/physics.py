@@ -79,9 +79,8 @@ class _HostStepper:
         control = np.repeat(ctrl.reshape(batch, 1, m.nu), self.substeps, axis=1)
         trajectory = np.empty((batch, self.substeps, state0.shape[1]))
         sensordata = np.empty((batch, self.substeps, m.nsensordata))
-        threads = min(batch, self.num_threads)
-        runner = self.pool if threads > 1 else self.serial
-        datas = self.datas[: max(1, threads)]
+        # The pool takes exactly one MjData per thread, whatever the batch.
+        runner, datas = (self.pool, self.datas) if batch > 1 else (self.serial, self.datas[:1])
         with self.lock:
             runner.rollout(
                 [m] * batch,

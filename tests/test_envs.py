@@ -223,3 +223,14 @@ def test_bad_actions_fail_at_trace_time(env):
         jax.jit(env.step)(state, jnp.zeros(9, jnp.int32))
     with pytest.raises(ValueError, match="object_state must have shape"):
         env.reset_to(jax.random.key(0), jnp.zeros(OBJECT_STATE_SIZE[env.name] + 1))
+
+
+@pytest.mark.parametrize("num_threads", [1, 3, 16])
+def test_c_engine_thread_pool_of_any_size_steps_any_batch(num_threads):
+    env = envs.load("valve", physics="c", num_threads=num_threads)
+    reference = envs.load("valve", physics="c", num_threads=1)
+    for batch in (1, 2, 5):
+        states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), batch))
+        actions = jnp.tile(jnp.asarray(scripted.finger_sweep(1)), (batch, 1))
+        pooled, serial = (jax.jit(jax.vmap(e.step))(states, actions).physics.qpos for e in (env, reference))
+        np.testing.assert_array_equal(pooled, serial)
