@@ -1,0 +1,147 @@
+"""Checks the JAX renderer against MuJoCo C's ``mj_multiRay``, pixel by pixel.
+
+``mj_ray_agreement(mj_model, camera, sample_qpos)`` works on any primitive-geom model; this
+module also holds a D'Claw-like primitive scene (three 3-link capsule fingers with fingertip
+balls, a free three-prong object, arena walls, a rotated box and ellipsoid, an invisible
+collision box and a floor plane) used by the tests and the throughput benchmark.
+
+    python -m envs.render_check --states 100 --size 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+
+import jax
+import mujoco
+import numpy as np
+
+from envs.render import Camera, camera_rays, make_depth_and_ids
+
+DCLAW_LIKE_CAMERA = Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0)
+
+_FINGER = """
+<body name="finger{i}" pos="{x:.4f} {y:.4f} 0.25" euler="0 0 {yaw:.4f}">
+  <joint name="f{i}_base" axis="1 0 0" range="-0.45 0.45"/>
+  <geom type="capsule" fromto="0 0 0 0 0 -0.055" size="0.012" rgba="0.75 0.75 0.78 1"/>
+  <body pos="0 0 -0.055">
+    <joint name="f{i}_mid" axis="0 1 0" range="-0.9 0.9"/>
+    <geom type="capsule" fromto="0 0 0 0 0 -0.065" size="0.011" rgba="0.25 0.3 0.8 1"/>
+    <body pos="0 0 -0.065">
+      <joint name="f{i}_tip" axis="0 1 0" range="-0.9 0.9"/>
+      <geom type="capsule" fromto="0 0 0 0 0 -0.055" size="0.01" rgba="0.75 0.75 0.78 1"/>
+      <geom type="sphere" pos="0 0 -0.06" size="0.012" rgba="0.9 0.5 0.1 1"/>
+    </body>
+  </body>
+</body>"""
+
+_WALL = '<geom type="box" pos="{x} {y} 0.04" size="{sx} {sy} 0.04" rgba="0.55 0.4 0.25 1"/>'
+
+
+def dclaw_like_scene() -> mujoco.MjModel:
+    """A D'Claw-like model of 24 primitive geoms (one of them invisible); its qpos is 9 finger
+    hinges then the object's free joint."""
+    fingers = "".join(
+        _FINGER.format(i=i, x=0.05 * np.cos(yaw), y=0.05 * np.sin(yaw), yaw=yaw)
+        for i, yaw in enumerate(np.deg2rad([0.0, 120.0, 240.0])))
+    walls = "".join(_WALL.format(x=x, y=y, sx=sx, sy=sy) for x, y, sx, sy in
+                    [(0.15, 0, 0.005, 0.155), (-0.15, 0, 0.005, 0.155),
+                     (0, 0.15, 0.155, 0.005), (0, -0.15, 0.155, 0.005)])
+    prong_colours = ["0.9 0.15 0.1 1", "0.1 0.8 0.2 1", "0.15 0.3 0.9 1"]
+    prongs = "".join(
+        f'<geom type="capsule" size="0.015 0.03" pos="{0.035 * np.cos(a):.4f} {0.035 * np.sin(a):.4f} 0"'
+        f' euler="{np.pi / 2:.4f} 0 {a + np.pi / 2:.4f}" rgba="{rgba}"/>'
+        for a, rgba in zip(np.deg2rad([0.0, 120.0, 240.0]), prong_colours, strict=True))
+    xml = f"""
+<mujoco model="dclaw_like_primitives">
+  <worldbody>
+    <light directional="true" pos="0 0 1" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="0 0 0.05" rgba="0.85 0.85 0.8 1"/>
+    <geom name="mount" type="box" pos="0 0 0.27" size="0.075 0.075 0.012" euler="0 0 0.5"
+          rgba="0.2 0.2 0.2 1"/>
+    <geom name="ramp" type="box" pos="-0.09 0.09 0.02" size="0.03 0.02 0.01" euler="0.3 0.4 0.8"
+          rgba="0.6 0.6 0.1 1"/>
+    <geom name="egg" type="ellipsoid" pos="-0.09 -0.09 0.03" size="0.03 0.015 0.02" euler="0.5 0 1"
+          rgba="0.7 0.2 0.7 1"/>
+    {walls}{fingers}
+    <body name="object" pos="0 0 0.03">
+      <freejoint/>
+      <geom name="hub" type="ellipsoid" size="0.02 0.02 0.012" rgba="0.3 0.3 0.3 1"/>
+      {prongs}
+      <geom name="object_collision" type="box" size="0.06 0.06 0.02" rgba="1 1 1 0"/>
+    </body>
+  </worldbody>
+</mujoco>"""
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def sample_dclaw_like_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -> np.ndarray:
+    """Finger joints uniform in their ranges; the object anywhere in the arena, any orientation."""
+    fingers = rng.uniform(mj_model.jnt_range[:9, 0], mj_model.jnt_range[:9, 1])
+    position = np.array([*rng.uniform(-0.09, 0.09, 2), rng.uniform(0.015, 0.12)])
+    quaternion = rng.normal(size=4)
+    return np.concatenate([fingers, position, quaternion / np.linalg.norm(quaternion)])
+
+
+def _mj_multiray(mj_model, mj_data, origin, directions):
+    geom_id = np.zeros(len(directions), np.int32)
+    distance = np.zeros(len(directions))
+    mujoco.mj_multiRay(mj_model, mj_data, origin, directions.ravel(), None, True, -1, geom_id, distance,
+                       None, len(directions), mujoco.mjMAXVAL)
+    return geom_id, distance
+
+
+def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
+                     sample_qpos: Callable[[np.random.Generator], np.ndarray], n_states: int = 100,
+                     size: int = 32, seed: int = 0) -> dict:
+    """Casts each pixel's central ray in ``n_states`` random states, with ``mj_multiRay``
+    (float64, all geom groups, static geoms included, no body excluded) and with our renderer's
+    ``make_depth_and_ids``, and compares the hit geoms and distances.
+
+    Returns the fraction of pixels whose hit geom (or miss) agrees, and the largest and the
+    99th-percentile distance difference in metres over pixels where both hit the same geom."""
+    origin, directions = camera_rays(camera, size)
+    directions = directions.reshape(-1, 3)
+    mj_data = mujoco.MjData(mj_model)
+    rng = np.random.default_rng(seed)
+    poses, reference_ids, reference_distances = [], [], []
+    for _ in range(n_states):
+        mj_data.qpos[:] = sample_qpos(rng)
+        mujoco.mj_kinematics(mj_model, mj_data)
+        poses.append((mj_data.geom_xpos.astype(np.float32), mj_data.geom_xmat.astype(np.float32)))
+        geom_id, distance = _mj_multiray(mj_model, mj_data, origin, directions)
+        reference_ids.append(geom_id)
+        reference_distances.append(distance)
+    geom_xpos, geom_xmat = (np.stack(x) for x in zip(*poses, strict=True))
+    hits = jax.jit(jax.vmap(make_depth_and_ids(mj_model, camera, size)))
+    ids, distances = (np.asarray(x).reshape(n_states, -1) for x in hits(geom_xpos, geom_xmat))
+    reference_ids, reference_distances = np.stack(reference_ids), np.stack(reference_distances)
+    same = ids == reference_ids
+    both_hit = same & (ids >= 0)
+    errors = np.abs(distances[both_hit] - reference_distances[both_hit])
+    return {
+        "states": n_states,
+        "pixels": int(same.size),
+        "id_agreement": float(same.mean()),
+        "pixels_hit": float(both_hit.mean()),
+        "distance_max_abs_error_m": float(errors.max(initial=0.0)),
+        "distance_p99_abs_error_m": float(np.percentile(errors, 99)) if errors.size else 0.0,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=100)
+    parser.add_argument("--size", type=int, default=32)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    mj_model = dclaw_like_scene()
+    report = mj_ray_agreement(mj_model, DCLAW_LIKE_CAMERA, lambda rng: sample_dclaw_like_qpos(rng, mj_model),
+                              args.states, args.size, args.seed)
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
