@@ -85,12 +85,19 @@ def sample_dclaw_like_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -
     return np.concatenate([fingers, position, quaternion / np.linalg.norm(quaternion)])
 
 
+# Below this |cos| between ray and surface normal, a hit distance moves by more than 3e-6 m when
+# a float32-rounded pose shifts the surface by 3e-8 m: such grazing rays are reported apart.
+GRAZING_COSINE = 0.01
+
+
 def _mj_multiray(mj_model, mj_data, origin, directions):
+    """Hit geom ids, distances and |cos incidence| of rays from one origin, with MuJoCo C."""
     geom_id = np.zeros(len(directions), np.int32)
     distance = np.zeros(len(directions))
+    normal = np.zeros(directions.size)
     mujoco.mj_multiRay(mj_model, mj_data, origin, directions.ravel(), None, True, -1, geom_id, distance,
-                       None, len(directions), mujoco.mjMAXVAL)
-    return geom_id, distance
+                       normal, len(directions), mujoco.mjMAXVAL)
+    return geom_id, distance, np.abs(np.sum(normal.reshape(-1, 3) * directions, axis=-1))
 
 
 def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
@@ -100,34 +107,38 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
     (float64, all geom groups, static geoms included, no body excluded) and with our renderer's
     ``make_depth_and_ids``, and compares the hit geoms and distances.
 
-    Returns the fraction of pixels whose hit geom (or miss) agrees, and the largest and the
-    99th-percentile distance difference in metres over pixels where both hit the same geom."""
+    Returns the fraction of pixels whose hit geom (or miss) agrees and, over pixels where both
+    hit the same geom, the largest and 99th-percentile distance difference in metres, apart
+    for grazing rays (|cos incidence| < ``GRAZING_COSINE``, where float32 rounding of the
+    input pose alone can move the hit by more than 1e-5 m)."""
     origin, directions = camera_rays(camera, size)
     directions = directions.reshape(-1, 3)
     mj_data = mujoco.MjData(mj_model)
     rng = np.random.default_rng(seed)
-    poses, reference_ids, reference_distances = [], [], []
+    poses, references = [], []
     for _ in range(n_states):
         mj_data.qpos[:] = sample_qpos(rng)
         mujoco.mj_kinematics(mj_model, mj_data)
         poses.append((mj_data.geom_xpos.astype(np.float32), mj_data.geom_xmat.astype(np.float32)))
-        geom_id, distance = _mj_multiray(mj_model, mj_data, origin, directions)
-        reference_ids.append(geom_id)
-        reference_distances.append(distance)
+        references.append(_mj_multiray(mj_model, mj_data, origin, directions))
     geom_xpos, geom_xmat = (np.stack(x) for x in zip(*poses, strict=True))
+    reference_ids, reference_distances, cosines = (np.stack(x) for x in zip(*references, strict=True))
     hits = jax.jit(jax.vmap(make_depth_and_ids(mj_model, camera, size)))
     ids, distances = (np.asarray(x).reshape(n_states, -1) for x in hits(geom_xpos, geom_xmat))
-    reference_ids, reference_distances = np.stack(reference_ids), np.stack(reference_distances)
     same = ids == reference_ids
     both_hit = same & (ids >= 0)
-    errors = np.abs(distances[both_hit] - reference_distances[both_hit])
+    errors = np.abs(distances - reference_distances)
+    grazing = both_hit & (cosines < GRAZING_COSINE)
+    square = both_hit & ~grazing
     return {
         "states": n_states,
         "pixels": int(same.size),
         "id_agreement": float(same.mean()),
-        "pixels_hit": float(both_hit.mean()),
-        "distance_max_abs_error_m": float(errors.max(initial=0.0)),
-        "distance_p99_abs_error_m": float(np.percentile(errors, 99)) if errors.size else 0.0,
+        "pixels_hit_same_geom": float(both_hit.mean()),
+        "distance_max_abs_error_m": float(errors[square].max(initial=0.0)),
+        "distance_p99_abs_error_m": float(np.percentile(errors[square], 99)) if square.any() else 0.0,
+        "grazing_pixels": int(grazing.sum()),
+        "grazing_distance_max_abs_error_m": float(errors[grazing].max(initial=0.0)),
     }
 
 
