@@ -20,6 +20,8 @@ from its front (+z) side and only within its size when the size is positive.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import operator
 from collections.abc import Callable
 
 import jax
@@ -112,60 +114,109 @@ def _visible_geoms(mj_model: mujoco.MjModel) -> list[_Geoms]:
     return groups
 
 
-def _unit_sphere_entry(p: jax.Array, v: jax.Array) -> jax.Array:
-    """Entry distance of rays ``p + t v`` into the unit ball (last axis: 2 or 3 dims), inf on a
-    miss or from inside. Stable in float32: the discriminant is taken from the ray's closest
-    approach to the centre, and the near root as c / q (no cancellation)."""
-    a = jnp.maximum(jnp.sum(v * v, axis=-1), 1e-30)
-    b = jnp.sum(p * v, axis=-1)
-    c = jnp.sum(p * p, axis=-1) - 1
-    closest = p - (b / a)[..., None] * v
-    discriminant_over_a = 1 - jnp.sum(closest * closest, axis=-1)
-    q = jnp.sqrt(a * jnp.maximum(discriminant_over_a, 0)) - b
-    hit = (discriminant_over_a >= 0) & (c > 0) & (b < 0)
-    return jnp.where(hit, c / q, jnp.inf)
+# Vectors are tuples of 2 or 3 broadcastable arrays (structure of arrays), never arrays with a
+# trailing axis of 3: every vector operation is then elementwise, and XLA fuses a whole
+# ray-geom test into one loop instead of a chain of tiny reductions (5x faster on CPU).
+Vec = tuple
 
 
-def _plane_entry(p, v, size):
-    t = -p[..., 2] / v[..., 2]
-    on_plane = p[..., :2] + t[..., None] * v[..., :2]
-    within = jnp.all((size[:, :2] <= 0) | (jnp.abs(on_plane) <= size[:, :2]), axis=-1)
-    hit = (v[..., 2] < 0) & (p[..., 2] > 0) & within
-    return jnp.where(hit, t, jnp.inf)
+def _dot(a: Vec, b: Vec) -> jax.Array:
+    return functools.reduce(operator.add, (x * y for x, y in zip(a, b, strict=True)))
 
 
-def _sphere_entry(p, v, size):
-    radius = size[:, :1]
-    return _unit_sphere_entry(p / radius, v / radius)
+def _scale(a: Vec, factors) -> Vec:
+    return tuple(x * f for x, f in zip(a, factors, strict=True))
 
 
-def _ellipsoid_entry(p, v, size):
-    return _unit_sphere_entry(p / size, v / size)
+def _into_frame(rotation: jax.Array, vector: Vec) -> Vec:
+    """``R^T x`` for rotations (..., 3, 3) and a vector broadcastable against ``rotation[..., 0, 0]``."""
+    return tuple(_dot([rotation[..., j, i] for j in range(3)], vector) for i in range(3))
 
 
-def _capsule_entry(p, v, size):
+def _out_of_frame(rotation: jax.Array, vector: Vec) -> Vec:
+    """``R x``, broadcasting like ``_into_frame``."""
+    return tuple(_dot([rotation[..., i, j] for j in range(3)], vector) for i in range(3))
+
+
+def _cross(a: Vec, b: Vec) -> Vec:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+def _ball_entry(a, b, cross_squared, c, radius_squared) -> jax.Array:
+    """Near root of ``a t^2 + 2 b t + c = 0`` for a ray entering a ball from outside, inf on a
+    miss. Stable in float32: the discriminant ``b^2 - a c`` is passed as ``a r^2 - |p x v|^2``
+    (the ray's closest approach, no cancellation) and the near root is ``c / q``."""
+    discriminant = a * radius_squared - cross_squared
+    hit = (discriminant >= 0) & (c > 0) & (b < 0)
+    return jnp.where(hit, c / (jnp.sqrt(jnp.maximum(discriminant, 0)) - b), jnp.inf)
+
+
+# Entry distances (k, r) into the k geoms of one type, inf on a miss: m is the camera minus
+# each geom's centre (Vec of (k, 1)), rotation (k, 1, 3, 3) the geom frames, size (k, 1, 3)
+# their MuJoCo sizes, d the r unit ray directions (Vec of (1, r)); all in the world frame.
+# Rays are the minor axis so that XLA vectorizes over them; per-geom terms are written apart
+# from per-ray ones, which are mostly dot products with d.
+def _plane_entry(m, rotation, size, d):
+    p, v = _into_frame(rotation, m), _into_frame(rotation, d)
+    t = -p[2] / v[2]
+    half_x, half_y = (np.where(size[..., i] > 0, size[..., i], np.inf) for i in range(2))
+    within = (jnp.abs(p[0] + t * v[0]) <= half_x) & (jnp.abs(p[1] + t * v[1]) <= half_y)
+    return jnp.where((v[2] < 0) & (p[2] > 0) & within, t, jnp.inf)
+
+
+def _sphere_entry(m, rotation, size, d):
+    radius_squared = size[..., 0] ** 2
+    m_cross_d = _cross(m, d)
+    return _ball_entry(1.0, _dot(m, d), _dot(m_cross_d, m_cross_d), _dot(m, m) - radius_squared,
+                       radius_squared)
+
+
+def _ellipsoid_entry(m, rotation, size, d):
+    """The ellipsoid frame scaled by 1/size holds a unit ball."""
+    inverse_size = list(1 / np.moveaxis(size, -1, 0))
+    p, v = _scale(_into_frame(rotation, m), inverse_size), _scale(_into_frame(rotation, d), inverse_size)
+    p_cross_v = _cross(p, v)
+    return _ball_entry(_dot(v, v), _dot(p, v), _dot(p_cross_v, p_cross_v), _dot(p, p) - 1, 1.0)
+
+
+def _capsule_entry(m, rotation, size, d):
     """A capsule is the union of a finite cylinder and two end balls; for convex pieces seen
-    from outside, the union's entry is the nearest of the pieces' entries."""
-    radius, half_length = size[:, :1], size[:, 1]
-    side = _unit_sphere_entry(p[..., :2] / radius, v[..., :2] / radius)
-    side = jnp.where(jnp.abs(p[..., 2] + side * v[..., 2]) <= half_length, side, jnp.inf)
-    end = np.zeros_like(size)
-    end[:, 2] = half_length
-    ends = jnp.minimum(_unit_sphere_entry((p - end) / radius, v / radius),
-                       _unit_sphere_entry((p + end) / radius, v / radius))
-    return jnp.minimum(side, ends)
+    from outside, the union's entry is the nearest of the pieces' entries. The cylinder is
+    solved in the plane across the axis u: w is the camera's offset from the axis line, and
+    the ray's closest approach to that line is (d . (u x w)) / |d across u|."""
+    radius_squared, half_length = size[..., 0] ** 2, size[..., 1]
+    axis = tuple(rotation[..., i, 2] for i in range(3))
+    along = _dot(m, axis)
+    offset = tuple(m_i - along * u_i for m_i, u_i in zip(m, axis, strict=True))
+    d_along = _dot(d, axis)
+    side = _ball_entry(1 - d_along * d_along, _dot(offset, d), _dot(_cross(axis, offset), d) ** 2,
+                       _dot(offset, offset) - radius_squared, radius_squared)
+    side = jnp.where(jnp.abs(along + side * d_along) <= half_length, side, jnp.inf)
+    m_cross_d, axis_cross_d, m_dot_d = _cross(m, d), _cross(axis, d), _dot(m, d)
+    ends = []
+    for shift in (half_length, -half_length):
+        cross = tuple(a - shift * b for a, b in zip(m_cross_d, axis_cross_d, strict=True))
+        centre_offset = tuple(m_i - shift * u_i for m_i, u_i in zip(m, axis, strict=True))
+        ends.append(_ball_entry(1.0, m_dot_d - shift * d_along, _dot(cross, cross),
+                                _dot(centre_offset, centre_offset) - radius_squared, radius_squared))
+    return jnp.minimum(side, jnp.minimum(*ends))
 
 
-def _box_entry(p, v, size):
-    safe_v = jnp.where(jnp.abs(v) < 1e-30, 1e-30, v)
-    to_low, to_high = (-size - p) / safe_v, (size - p) / safe_v
-    enter = jnp.max(jnp.minimum(to_low, to_high), axis=-1)
-    leave = jnp.min(jnp.maximum(to_low, to_high), axis=-1)
+def _box_entry(m, rotation, size, d):
+    enter, leave = -jnp.inf, jnp.inf
+    halves = np.moveaxis(size, -1, 0)
+    for p_i, v_i, half in zip(_into_frame(rotation, m), _into_frame(rotation, d), halves, strict=True):
+        inverse = 1 / jnp.where(jnp.abs(v_i) < 1e-30, 1e-30, v_i)
+        to_low, to_high = (-half - p_i) * inverse, (half - p_i) * inverse
+        enter = jnp.maximum(enter, jnp.minimum(to_low, to_high))
+        leave = jnp.minimum(leave, jnp.maximum(to_low, to_high))
     return jnp.where((enter <= leave) & (enter > 0), enter, jnp.inf)
 
 
+# Outward (unnormalized) normals at surface points q of the geom frame; size: (r, 3).
 def _plane_normal(q, size):
-    return jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], q.dtype), q.shape)
+    zero = jnp.zeros_like(q[0])
+    return zero, zero, zero + 1
 
 
 def _sphere_normal(q, size):
@@ -173,91 +224,85 @@ def _sphere_normal(q, size):
 
 
 def _ellipsoid_normal(q, size):
-    return q / (size * size)
+    return tuple(q_i / (size[:, i] * size[:, i]) for i, q_i in enumerate(q))
 
 
 def _capsule_normal(q, size):
-    return q.at[..., 2].add(-jnp.clip(q[..., 2], -size[..., 1], size[..., 1]))
+    return q[0], q[1], q[2] - jnp.clip(q[2], -size[:, 1], size[:, 1])
 
 
 def _box_normal(q, size):
-    scaled = jnp.abs(q) / size
-    face = scaled == jnp.max(scaled, axis=-1, keepdims=True)
-    return jnp.where(face, jnp.sign(q), 0.0)
+    scaled = [jnp.abs(q_i) / size[:, i] for i, q_i in enumerate(q)]
+    largest = jnp.maximum(scaled[0], jnp.maximum(scaled[1], scaled[2]))
+    return tuple(jnp.where(s == largest, jnp.sign(q_i), 0.0) for s, q_i in zip(scaled, q, strict=True))
 
 
-# Per type: entry distance(p, v, size) of rays p + t v in the geom frame, and the outward
-# (unnormalized) normal at a surface point q of the geom frame.
 _ENTRY = {PLANE: _plane_entry, SPHERE: _sphere_entry, CAPSULE: _capsule_entry,
           ELLIPSOID: _ellipsoid_entry, BOX: _box_entry}
 _NORMAL = {PLANE: _plane_normal, SPHERE: _sphere_normal, CAPSULE: _capsule_normal,
            ELLIPSOID: _ellipsoid_normal, BOX: _box_normal}
 
 
-def _into_frame(rotation: jax.Array, vector: jax.Array) -> jax.Array:
-    """``R^T x``, broadcasting rotations (..., 3, 3) against vectors (..., 3).
-
-    A broadcast product and sum rather than a matmul: it stays float32 on GPUs (whose default
-    matmul precision is TF32) and fuses into the ray-geom tests."""
-    return jnp.sum(rotation * vector[..., :, None], axis=-2)
-
-
-def _out_of_frame(rotation: jax.Array, vector: jax.Array) -> jax.Array:
-    """``R x``, broadcasting like ``_into_frame``."""
-    return jnp.sum(rotation * vector[..., None, :], axis=-1)
-
-
 @dataclasses.dataclass(frozen=True)
 class _Scene:
-    """The visible geoms of one frame, in group order: rotations (k, 3, 3) and the camera
-    position in each geom's frame (k, 3), one entry per group."""
+    """The visible geoms of one frame, one entry per group: world positions (k, 3), rotations
+    (k, 3, 3), and the camera position in each geom's frame (a Vec of (k,))."""
 
+    positions: list[jax.Array]
     rotations: list[jax.Array]
-    cameras: list[jax.Array]
+    cameras: list[Vec]
 
 
-def _pose_scene(groups: list[_Geoms], geom_xpos, geom_xmat, origin) -> _Scene:
+def _pose_scene(groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray) -> _Scene:
     geom_xmat = jnp.reshape(geom_xmat, (-1, 3, 3))
+    positions = [geom_xpos[g.ids] for g in groups]
     rotations = [geom_xmat[g.ids] for g in groups]
-    cameras = [_into_frame(r, origin - geom_xpos[g.ids]) for g, r in zip(groups, rotations, strict=True)]
-    return _Scene(rotations, cameras)
+    cameras = [_into_frame(r, tuple(origin[i] - x[:, i] for i in range(3)))
+               for x, r in zip(positions, rotations, strict=True)]
+    return _Scene(positions, rotations, cameras)
 
 
-def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: jax.Array):
-    """Distance (r,) to the nearest visible surface along each unit direction (r, 3), inf on a
+def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, origin: np.ndarray):
+    """Distance (r,) to the nearest visible surface along each unit direction (3, r), inf on a
     miss, and the index (r,) of the hit geom among all groups' geoms."""
+    rays = tuple(d[None, :] for d in directions)
     distances = jnp.concatenate(
-        [_ENTRY[g.geom_type](p, _into_frame(r, directions[:, None, :]), g.size)
-         for g, r, p in zip(groups, scene.rotations, scene.cameras, strict=True)], axis=-1)
-    nearest = jnp.argmin(distances, axis=-1)
-    return jnp.take_along_axis(distances, nearest[:, None], axis=-1)[:, 0], nearest
+        [_ENTRY[g.geom_type](tuple(origin[i] - x[:, i, None] for i in range(3)), r[:, None], g.size[:, None],
+                             rays)
+         for g, x, r in zip(groups, scene.positions, scene.rotations, strict=True)])
+    nearest = jnp.argmin(distances, axis=0)
+    return jnp.take_along_axis(distances, nearest[None], axis=0)[0], nearest
 
 
 def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, checker_floor: bool):
     """Linear rgb (r, 3) of each ray's hit: geom colour x (ambient + Lambert), planes checkered."""
     rotation = jnp.concatenate(scene.rotations)[nearest]
-    camera = jnp.concatenate(scene.cameras)[nearest]
+    camera = [jnp.concatenate(c)[nearest] for c in zip(*scene.cameras, strict=True)]
     size = jnp.asarray(np.concatenate([g.size for g in groups]))[nearest]
     rgb = jnp.asarray(np.concatenate([g.rgb for g in groups]))[nearest]
     geom_type = jnp.asarray(np.concatenate([np.full(g.ids.size, g.geom_type) for g in groups]))[nearest]
     hit = jnp.isfinite(distance)
-    point = camera + jnp.where(hit, distance, 0)[:, None] * _into_frame(rotation, directions)
-    normal = jnp.select([geom_type[:, None] == g.geom_type for g in groups],
-                        [_NORMAL[g.geom_type](point, size) for g in groups])
+    travel = jnp.where(hit, distance, 0)
+    local_directions = _into_frame(rotation, tuple(directions))
+    point = tuple(c + travel * d for c, d in zip(camera, local_directions, strict=True))
+    normals = [_NORMAL[g.geom_type](point, size) for g in groups]
+    is_type = [geom_type == g.geom_type for g in groups]
+    normal = tuple(jnp.select(is_type, [n[i] for n in normals]) for i in range(3))
     normal = _out_of_frame(rotation, normal)
-    normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
     light = np.asarray(LIGHT_DIRECTION, np.float32) / np.linalg.norm(LIGHT_DIRECTION)
-    brightness = AMBIENT + DIFFUSE * jnp.maximum(jnp.sum(normal * light, axis=-1), 0)
+    cosine = _dot(normal, light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
+    brightness = AMBIENT + DIFFUSE * jnp.maximum(cosine, 0)
     if checker_floor:
-        cell = jnp.floor(point[:, :2] / CHECKER_CELL_M).astype(jnp.int32)
-        dark = (geom_type == PLANE) & ((cell[:, 0] + cell[:, 1]) % 2 == 1)
+        parity = (jnp.floor(point[0] / CHECKER_CELL_M) + jnp.floor(point[1] / CHECKER_CELL_M)) % 2
+        dark = (geom_type == PLANE) & (parity == 1)
         brightness = jnp.where(dark, CHECKER_DARKENING * brightness, brightness)
     return jnp.where(hit[:, None], rgb * brightness[:, None], np.asarray(BACKGROUND_RGB, np.float32))
 
 
 def _camera_arrays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ray origin (3,) and unit directions (3, resolution^2), float32, rows first."""
     origin, directions = camera_rays(camera, resolution)
-    return origin.astype(np.float32), directions.reshape(-1, 3).astype(np.float32)
+    return origin.astype(np.float32), directions.reshape(-1, 3).T.astype(np.float32)
 
 
 def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
@@ -274,7 +319,7 @@ def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supe
 
     def render(geom_xpos: jax.Array, geom_xmat: jax.Array) -> jax.Array:
         scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
-        distance, nearest = _nearest_hits(groups, scene, directions)
+        distance, nearest = _nearest_hits(groups, scene, directions, origin)
         rgb = _shade(groups, scene, directions, distance, nearest, checker_floor)
         rgb = rgb.reshape(size, supersample, size, supersample, 3).mean(axis=(1, 3))
         return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
@@ -294,7 +339,7 @@ def make_depth_and_ids(mj_model: mujoco.MjModel, camera: Camera,
 
     def hits(geom_xpos: jax.Array, geom_xmat: jax.Array) -> tuple[jax.Array, jax.Array]:
         scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
-        distance, nearest = _nearest_hits(groups, scene, directions)
+        distance, nearest = _nearest_hits(groups, scene, directions, origin)
         geom_id = jnp.where(jnp.isfinite(distance), geom_ids[nearest], -1)
         return geom_id.reshape(size, size), distance.reshape(size, size)
 
