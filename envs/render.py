@@ -275,12 +275,21 @@ def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, o
 
 
 def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, checker_floor: bool):
-    """Linear rgb (r, 3) of each ray's hit: geom colour x (ambient + Lambert), planes checkered."""
-    rotation = jnp.concatenate(scene.rotations)[nearest]
-    camera = [jnp.concatenate(c)[nearest] for c in zip(*scene.cameras, strict=True)]
-    size = jnp.asarray(np.concatenate([g.size for g in groups]))[nearest]
-    rgb = jnp.asarray(np.concatenate([g.rgb for g in groups]))[nearest]
-    geom_type = jnp.asarray(np.concatenate([np.full(g.ids.size, g.geom_type) for g in groups]))[nearest]
+    """Linear rgb (r, 3) of each ray's hit: geom colour x (ambient + Lambert), planes checkered.
+
+    Works in the hit geom's frame (the light too), with each ray's geom data fetched by one
+    gather from a per-frame table and one from a constant table."""
+    light = np.asarray(LIGHT_DIRECTION, np.float32) / np.linalg.norm(LIGHT_DIRECTION)
+    rotations = jnp.concatenate(scene.rotations)
+    cameras = jnp.stack([jnp.concatenate(c) for c in zip(*scene.cameras, strict=True)], -1)
+    lights = jnp.stack(_into_frame(rotations, tuple(light)), -1)
+    posed = jnp.concatenate([rotations.reshape(-1, 9), cameras, lights], -1)
+    fixed = np.concatenate([np.concatenate([g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type)], -1)
+                            for g in groups])
+    # jnp.take, not indexing: XLA:CPU runs the batched gather that vmap makes of it 6x faster.
+    posed, fixed = (jnp.take(table, nearest, axis=0, mode="clip") for table in (posed, jnp.asarray(fixed)))
+    rotation, camera, local_light = posed[:, :9].reshape(-1, 3, 3), posed[:, 9:12].T, posed[:, 12:].T
+    size, rgb, geom_type = fixed[:, :3], fixed[:, 3:6], fixed[:, 6]
     hit = jnp.isfinite(distance)
     travel = jnp.where(hit, distance, 0)
     local_directions = _into_frame(rotation, tuple(directions))
@@ -288,13 +297,11 @@ def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, c
     normals = [_NORMAL[g.geom_type](point, size) for g in groups]
     is_type = [geom_type == g.geom_type for g in groups]
     normal = tuple(jnp.select(is_type, [n[i] for n in normals]) for i in range(3))
-    normal = _out_of_frame(rotation, normal)
-    light = np.asarray(LIGHT_DIRECTION, np.float32) / np.linalg.norm(LIGHT_DIRECTION)
-    cosine = _dot(normal, light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
+    cosine = _dot(normal, local_light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
     brightness = AMBIENT + DIFFUSE * jnp.maximum(cosine, 0)
     if checker_floor:
-        parity = (jnp.floor(point[0] / CHECKER_CELL_M) + jnp.floor(point[1] / CHECKER_CELL_M)) % 2
-        dark = (geom_type == PLANE) & (parity == 1)
+        cells = jnp.floor(point[0] / CHECKER_CELL_M) + jnp.floor(point[1] / CHECKER_CELL_M)
+        dark = (geom_type == PLANE) & (cells - 2 * jnp.floor(cells / 2) == 1)
         brightness = jnp.where(dark, CHECKER_DARKENING * brightness, brightness)
     return jnp.where(hit[:, None], rgb * brightness[:, None], np.asarray(BACKGROUND_RGB, np.float32))
 
