@@ -174,11 +174,21 @@ def _load_scene(spec: str) -> tuple[mujoco.MjModel, Camera]:
 
 
 def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_seconds: float,
-        with_opengl: bool) -> dict:
+        with_opengl: bool, out: str | None = None) -> dict:
+    """Times every row; with ``out``, the rows so far are written there after each one (a run
+    cut short still leaves its numbers)."""
     mj_model, camera = _load_scene(scene)
     poses = random_poses(mj_model, 64)
     on_cpu = jax.default_backend() == "cpu"
     rows, notes = [], []
+
+    def record(row: dict) -> None:
+        rows.append(row)
+        print(_format_row(row), flush=True)
+        if out:
+            with open(out, "w") as f:
+                json.dump({"scene": scene, "partial": True, "rows": rows}, f, indent=2)
+
     for size in sizes:
         for supersample in supersamples:
             setting = {"size": size, "supersample": supersample, "rays_per_pixel": supersample ** 2}
@@ -186,10 +196,9 @@ def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_s
                        "mjx_ray": make_mjx_ray_renderer(mj_model, camera, size, supersample)}
             for method, render in methods.items():
                 for batch in batches:
-                    rows.append({"method": method, **setting, "batch": batch,
-                                 **time_jax(render, poses, size, supersample, batch, max_rays_per_chunk,
-                                            min_seconds)})
-                    print(_format_row(rows[-1]), flush=True)
+                    record({"method": method, **setting, "batch": batch,
+                            **time_jax(render, poses, size, supersample, batch, max_rays_per_chunk,
+                                       min_seconds)})
             if not (with_opengl and on_cpu):
                 continue
             gl, reason = opengl_renderer(mj_model, camera, size, supersample)
@@ -200,9 +209,8 @@ def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_s
                 continue
             gl_context, render = gl
             for batch in batches:
-                rows.append({"method": "opengl", **setting, "batch": batch,
-                             **time_opengl(render, poses, batch, min_seconds)})
-                print(_format_row(rows[-1]), flush=True)
+                record({"method": "opengl", **setting, "batch": batch,
+                        **time_opengl(render, poses, batch, min_seconds)})
             gl_context.close()
     if with_opengl and not on_cpu:
         notes.append("opengl skipped: measured on CPU runs only")
@@ -260,7 +268,7 @@ def main() -> None:
     args = parser.parse_args()
     batches = args.batches or (QUICK_BATCHES if args.quick else BATCHES)
     report = run(args.scene, batches, args.sizes, args.supersamples, args.max_rays_per_chunk,
-                 args.min_seconds, not args.no_opengl)
+                 args.min_seconds, not args.no_opengl, args.out)
     print(table(report))
     for note in report["notes"]:
         print(note)
