@@ -1,0 +1,61 @@
+"""Goal photos from a user's folder, and rollout videos."""
+
+import numpy as np
+import pytest
+
+Image = pytest.importorskip("PIL.Image", reason="goal images and videos need Pillow")
+
+from envs.goals import GoalImageError, load_goal_images  # noqa: E402
+from envs.video import write_video  # noqa: E402
+
+
+def _photo(height: int, width: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
+
+
+@pytest.fixture
+def goal_folder(tmp_path):
+    Image.fromarray(_photo(120, 160)).save(tmp_path / "a_success.png")
+    Image.fromarray(_photo(200, 150, seed=1)).save(tmp_path / "b_success.JPG")
+    (tmp_path / ".DS_Store").write_bytes(b"\0")
+    return tmp_path
+
+
+def test_goal_photos_are_cropped_resized_and_stacked(goal_folder):
+    images = load_goal_images(goal_folder, size=32)
+    assert images.shape == (2, 32, 32, 3) and images.dtype == np.uint8
+    flat_grey = np.full((64, 96, 3), 128, np.uint8)
+    Image.fromarray(flat_grey).save(goal_folder / "c_grey.png")
+    assert np.all(load_goal_images(goal_folder, size=16)[-1] == 128)
+
+
+@pytest.mark.parametrize("name, write", [
+    ("broken.png", lambda path: path.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)),
+    ("notes.txt", lambda path: path.write_text("not an image")),
+    ("grey.png", lambda path: Image.fromarray(_photo(40, 40)[..., 0]).save(path)),
+    ("alpha.png", lambda path: Image.fromarray(np.dstack([_photo(40, 40)] * 2)[..., :4]).save(path)),
+])
+def test_a_bad_file_gives_one_error_naming_it(goal_folder, name, write):
+    write(goal_folder / name)
+    with pytest.raises(GoalImageError, match=name) as error:
+        load_goal_images(goal_folder)
+    assert "a_success" not in str(error.value)
+
+
+def test_missing_or_empty_folder_is_refused(tmp_path):
+    with pytest.raises(GoalImageError, match="no goal images"):
+        load_goal_images(tmp_path)
+    with pytest.raises(GoalImageError, match="not a folder"):
+        load_goal_images(tmp_path / "absent")
+
+
+def test_gif_holds_every_frame_upscaled(tmp_path):
+    frames = np.stack([_photo(8, 8, seed=i) for i in range(3)])
+    path = write_video(frames, tmp_path / "rollout.gif", fps=5, scale=4)
+    with Image.open(path) as gif:
+        assert gif.n_frames == 3 and gif.size == (32, 32)
+
+
+def test_video_refuses_float_frames(tmp_path):
+    with pytest.raises(ValueError, match="uint8"):
+        write_video(np.zeros((2, 8, 8, 3), np.float32), tmp_path / "x.gif")
