@@ -31,7 +31,6 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")  # read when mujoco creates a GL co
 
 import argparse  # noqa: E402
 import copy  # noqa: E402
-import importlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -44,7 +43,7 @@ import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from envs.render import BACKGROUND_RGB, Camera, camera_rays, make_renderer  # noqa: E402
-from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene  # noqa: E402
+from envs.render_check import load_scene, random_qpos  # noqa: E402
 
 SIZES = (16, 32, 64)
 SUPERSAMPLES = (1, 4)
@@ -53,20 +52,13 @@ QUICK_BATCHES = (1, 10)
 OPENGL_MAX_FRAMES = 100
 
 
-def dclaw_like() -> tuple[mujoco.MjModel, Camera]:
-    """The default scene: 25 primitive geoms arranged like a D'Claw over a free object."""
-    return dclaw_like_scene(), DCLAW_LIKE_CAMERA
-
-
 def random_poses(mj_model: mujoco.MjModel, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Geom positions (n, ngeom, 3) and rotations (n, ngeom, 3, 3), float32, of n states drawn
-    around qpos0 (any joint type: a random velocity integrated for 0.3 s)."""
+    """Geom positions (n, ngeom, 3) and rotations (n, ngeom, 3, 3), float32, of n random states."""
     rng = np.random.default_rng(seed)
     mj_data = mujoco.MjData(mj_model)
     positions, rotations = [], []
     for _ in range(n):
-        mj_data.qpos[:] = mj_model.qpos0
-        mujoco.mj_integratePos(mj_model, mj_data.qpos, rng.normal(size=mj_model.nv), 0.3)
+        mj_data.qpos[:] = random_qpos(rng, mj_model)
         mujoco.mj_kinematics(mj_model, mj_data)
         positions.append(mj_data.geom_xpos.copy())
         rotations.append(mj_data.geom_xmat.reshape(-1, 3, 3).copy())
@@ -168,16 +160,11 @@ def time_opengl(render: Callable, poses, batch: int, min_seconds: float) -> dict
             "frames_timed": frames}
 
 
-def _load_scene(spec: str) -> tuple[mujoco.MjModel, Camera]:
-    module, _, function = spec.partition(":")
-    return getattr(importlib.import_module(module), function)()
-
-
 def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_seconds: float,
         with_opengl: bool, out: str | None = None) -> dict:
     """Times every row; with ``out``, the rows so far are written there after each one (a run
     cut short still leaves its numbers)."""
-    mj_model, camera = _load_scene(scene)
+    mj_model, camera = load_scene(scene)
     poses = random_poses(mj_model, 64)
     on_cpu = jax.default_backend() == "cpu"
     rows, notes = [], []
@@ -257,7 +244,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", help="write the JSON report here")
     parser.add_argument("--quick", action="store_true", help=f"batches {QUICK_BATCHES} instead of {BATCHES}")
-    parser.add_argument("--scene", default="benchmarks.render_throughput:dclaw_like",
+    parser.add_argument("--scene", default="envs.render_check:dclaw_like",
                         help="MODULE:FUNCTION returning (MjModel, Camera)")
     parser.add_argument("--sizes", type=int, nargs="+", default=SIZES)
     parser.add_argument("--supersamples", type=int, nargs="+", default=SUPERSAMPLES)

@@ -5,12 +5,13 @@ module also holds a D'Claw-like primitive scene (three 3-link capsule fingers wi
 balls, a free three-prong object, arena walls, a rotated box and ellipsoid, an invisible
 collision box and a floor plane) used by the tests and the throughput benchmark.
 
-    python -m envs.render_check --states 100 --size 32
+    python -m envs.render_check --states 100 --size 32 [--scene MODULE:FUNCTION]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 from collections.abc import Callable
 
@@ -77,12 +78,34 @@ def dclaw_like_scene() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(xml)
 
 
-def sample_dclaw_like_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -> np.ndarray:
-    """Finger joints uniform in their ranges; the object anywhere in the arena, any orientation."""
-    fingers = rng.uniform(mj_model.jnt_range[:9, 0], mj_model.jnt_range[:9, 1])
-    position = np.array([*rng.uniform(-0.09, 0.09, 2), rng.uniform(0.015, 0.12)])
-    quaternion = rng.normal(size=4)
-    return np.concatenate([fingers, position, quaternion / np.linalg.norm(quaternion)])
+def dclaw_like() -> tuple[mujoco.MjModel, Camera]:
+    """The D'Claw-like scene and its camera: the default ``--scene`` here and in the benchmark."""
+    return dclaw_like_scene(), DCLAW_LIKE_CAMERA
+
+
+def random_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -> np.ndarray:
+    """A random configuration of any model: limited hinges and slides uniform in their range,
+    unlimited ones near qpos0, free bodies moved a few centimetres and turned anyhow."""
+    qpos = mj_model.qpos0.copy()
+    for joint in range(mj_model.njnt):
+        start, kind = mj_model.jnt_qposadr[joint], mj_model.jnt_type[joint]
+        if kind in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            low, high = mj_model.jnt_range[joint]
+            limited = mj_model.jnt_limited[joint] and low < high
+            qpos[start] = rng.uniform(low, high) if limited else qpos[start] + rng.normal(scale=0.5)
+        else:
+            if kind == mujoco.mjtJoint.mjJNT_FREE:
+                qpos[start:start + 3] += rng.normal(scale=0.05, size=3)
+                start += 3
+            quaternion = rng.normal(size=4)
+            qpos[start:start + 4] = quaternion / np.linalg.norm(quaternion)
+    return qpos
+
+
+def load_scene(spec: str) -> tuple[mujoco.MjModel, Camera]:
+    """``MODULE:FUNCTION`` -> what that function returns: ``(MjModel, Camera)``."""
+    module, _, function = spec.partition(":")
+    return getattr(importlib.import_module(module), function)()
 
 
 # Below this |cos| between ray and surface normal, a hit distance moves by more than 3e-6 m when
@@ -144,13 +167,15 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", default="envs.render_check:dclaw_like",
+                        help="MODULE:FUNCTION returning (MjModel, Camera)")
     parser.add_argument("--states", type=int, default=100)
     parser.add_argument("--size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    mj_model = dclaw_like_scene()
-    report = mj_ray_agreement(mj_model, DCLAW_LIKE_CAMERA, lambda rng: sample_dclaw_like_qpos(rng, mj_model),
-                              args.states, args.size, args.seed)
+    mj_model, camera = load_scene(args.scene)
+    report = mj_ray_agreement(mj_model, camera, lambda rng: random_qpos(rng, mj_model), args.states,
+                              args.size, args.seed)
     print(json.dumps(report, indent=2))
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from envs.render import BACKGROUND_RGB, Camera, make_depth_and_ids, make_renderer
-from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene, mj_ray_agreement, sample_dclaw_like_qpos
+from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene, mj_ray_agreement, random_qpos
 
 FRONT_CAMERA = Camera(lookat=(0.0, 0.0, 0.0), distance=1.0, azimuth=90.0, elevation=-20.0)
 
@@ -70,7 +70,7 @@ def test_geoms_render_where_geometry_says(hand_placed):
 def test_vmap_and_flat_rotations_match_single_frames():
     mj_model = dclaw_like_scene()
     rng = np.random.default_rng(1)
-    poses = [_posed(mj_model, sample_dclaw_like_qpos(rng, mj_model)) for _ in range(2)]
+    poses = [_posed(mj_model, random_qpos(rng, mj_model)) for _ in range(2)]
     render = make_renderer(mj_model, DCLAW_LIKE_CAMERA, size=16, supersample=2)
     geom_xpos, geom_xmat = (np.stack(x) for x in zip(*poses, strict=True))
     batch = jax.jit(jax.vmap(render))(geom_xpos, geom_xmat.reshape(2, -1, 9))
@@ -101,7 +101,7 @@ def test_camera_frames_what_mujoco_free_camera_frames():
 
 def test_central_rays_agree_with_mj_ray_on_a_sample():
     mj_model = dclaw_like_scene()
-    report = mj_ray_agreement(mj_model, DCLAW_LIKE_CAMERA, lambda rng: sample_dclaw_like_qpos(rng, mj_model),
+    report = mj_ray_agreement(mj_model, DCLAW_LIKE_CAMERA, lambda rng: random_qpos(rng, mj_model),
                               n_states=8, size=16)
     assert report["id_agreement"] >= 0.995, report
     assert report["distance_max_abs_error_m"] <= 1e-5, report
