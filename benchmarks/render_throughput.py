@@ -14,7 +14,7 @@ per-ray intermediates fit in memory. Frames/s counts output images.
 
 OpenGL needs OSMesa, software rendering without a display (Debian/Ubuntu)::
 
-    apt-get install -y libosmesa6   # MUJOCO_GL=osmesa is set by this script when unset
+    apt-get install -y libosmesa6   # this script then sets MUJOCO_GL=osmesa unless it is set
 
 Without it the ``opengl`` column is skipped with a message.
 
@@ -25,9 +25,11 @@ Without it the ``opengl`` column is skipped with a message.
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # read when mujoco creates a GL context
+if ctypes.util.find_library("OSMesa"):
+    os.environ.setdefault("MUJOCO_GL", "osmesa")  # read when mujoco is imported
 
 import argparse  # noqa: E402
 import copy  # noqa: E402

@@ -180,10 +180,10 @@ def _ellipsoid_entry(m, rotation, size, d):
 
 
 def _capsule_entry(m, rotation, size, d):
-    """A capsule is the union of a finite cylinder and two end balls; for convex pieces seen
-    from outside, the union's entry is the nearest of the pieces' entries. The cylinder is
-    solved in the plane across the axis u: w is the camera's offset from the axis line, and
-    the ray's closest approach to that line is (d . (u x w)) / |d across u|."""
+    """A capsule is a finite cylinder capped by two balls. The cylinder is solved in the plane
+    across the axis u (w: the camera's offset from the axis line; the ray's closest approach to
+    that line is (d . (u x w)) / |d across u|). Where the ray enters the infinite cylinder
+    beyond an end, or starts inside it, only that end's ball can be hit first: one ball test."""
     radius_squared, half_length = size[..., 0] ** 2, size[..., 1]
     axis = tuple(rotation[..., i, 2] for i in range(3))
     along = _dot(m, axis)
@@ -191,15 +191,13 @@ def _capsule_entry(m, rotation, size, d):
     d_along = _dot(d, axis)
     side = _ball_entry(1 - d_along * d_along, _dot(offset, d), _dot(_cross(axis, offset), d) ** 2,
                        _dot(offset, offset) - radius_squared, radius_squared)
-    side = jnp.where(jnp.abs(along + side * d_along) <= half_length, side, jnp.inf)
-    m_cross_d, axis_cross_d, m_dot_d = _cross(m, d), _cross(axis, d), _dot(m, d)
-    ends = []
-    for shift in (half_length, -half_length):
-        cross = tuple(a - shift * b for a, b in zip(m_cross_d, axis_cross_d, strict=True))
-        centre_offset = tuple(m_i - shift * u_i for m_i, u_i in zip(m, axis, strict=True))
-        ends.append(_ball_entry(1.0, m_dot_d - shift * d_along, _dot(cross, cross),
-                                _dot(centre_offset, centre_offset) - radius_squared, radius_squared))
-    return jnp.minimum(side, jnp.minimum(*ends))
+    height = jnp.where(jnp.isfinite(side), along + side * d_along, along)
+    end = jnp.where(height > 0, half_length, -half_length)
+    to_end = tuple(m_i - end * u_i for m_i, u_i in zip(m, axis, strict=True))
+    to_end_cross_d = _cross(to_end, d)
+    cap = _ball_entry(1.0, _dot(to_end, d), _dot(to_end_cross_d, to_end_cross_d),
+                      _dot(to_end, to_end) - radius_squared, radius_squared)
+    return jnp.minimum(jnp.where(jnp.abs(height) <= half_length, side, jnp.inf), cap)
 
 
 def _box_entry(m, rotation, size, d):
@@ -213,22 +211,19 @@ def _box_entry(m, rotation, size, d):
     return jnp.where((enter <= leave) & (enter > 0), enter, jnp.inf)
 
 
-# Outward (unnormalized) normals at surface points q of the geom frame; size: (r, 3).
-def _plane_normal(q, size):
-    zero = jnp.zeros_like(q[0])
-    return zero, zero, zero + 1
-
-
-def _sphere_normal(q, size):
-    return q
-
-
-def _ellipsoid_normal(q, size):
-    return tuple(q_i / (size[:, i] * size[:, i]) for i, q_i in enumerate(q))
-
-
-def _capsule_normal(q, size):
-    return q[0], q[1], q[2] - jnp.clip(q[2], -size[:, 1], size[:, 1])
+def _normal_coefficients(geom_type: int, size: np.ndarray) -> np.ndarray:
+    """(k, 9) constants of the outward normal, unnormalized, at a surface point q of the geom
+    frame: ``(q - clip(q, -segment, segment)) * curvature + constant`` for every type but the
+    box (whose normal is the axis of its largest scaled coordinate). For a ball, capsule or
+    ellipsoid that is q minus the nearest point of its core segment, scaled by 1/size^2."""
+    segment, curvature, constant = np.zeros_like(size), np.ones_like(size), np.zeros_like(size)
+    if geom_type == CAPSULE:
+        segment[:, 2] = size[:, 1]
+    elif geom_type == ELLIPSOID:
+        curvature = 1 / size**2
+    elif geom_type == PLANE:
+        curvature[:], constant[:, 2] = 0, 1
+    return np.concatenate([segment, curvature, constant], -1)
 
 
 def _box_normal(q, size):
@@ -239,8 +234,6 @@ def _box_normal(q, size):
 
 _ENTRY = {PLANE: _plane_entry, SPHERE: _sphere_entry, CAPSULE: _capsule_entry,
           ELLIPSOID: _ellipsoid_entry, BOX: _box_entry}
-_NORMAL = {PLANE: _plane_normal, SPHERE: _sphere_normal, CAPSULE: _capsule_normal,
-           ELLIPSOID: _ellipsoid_normal, BOX: _box_normal}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,7 +264,9 @@ def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, o
                              rays)
          for g, x, r in zip(groups, scene.positions, scene.rotations, strict=True)])
     nearest = jnp.argmin(distances, axis=0)
-    return jnp.take_along_axis(distances, nearest[None], axis=0)[0], nearest
+    if jax.default_backend() == "cpu":  # XLA:CPU: reading the minimum back is 3x faster than a min
+        return jnp.take_along_axis(distances, nearest[None], axis=0)[0], nearest
+    return jnp.min(distances, axis=0), nearest  # GPU: fused with the argmin into one pass
 
 
 def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, checker_floor: bool):
@@ -284,19 +279,22 @@ def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, c
     cameras = jnp.stack([jnp.concatenate(c) for c in zip(*scene.cameras, strict=True)], -1)
     lights = jnp.stack(_into_frame(rotations, tuple(light)), -1)
     posed = jnp.concatenate([rotations.reshape(-1, 9), cameras, lights], -1)
-    fixed = np.concatenate([np.concatenate([g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type)], -1)
-                            for g in groups])
+    fixed = np.concatenate([np.concatenate([g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type),
+                                            _normal_coefficients(g.geom_type, g.size)], -1) for g in groups])
     # jnp.take, not indexing: XLA:CPU runs the batched gather that vmap makes of it 6x faster.
     posed, fixed = (jnp.take(table, nearest, axis=0, mode="clip") for table in (posed, jnp.asarray(fixed)))
     rotation, camera, local_light = posed[:, :9].reshape(-1, 3, 3), posed[:, 9:12].T, posed[:, 12:].T
     size, rgb, geom_type = fixed[:, :3], fixed[:, 3:6], fixed[:, 6]
+    segment, curvature, constant = fixed[:, 7:10].T, fixed[:, 10:13].T, fixed[:, 13:16].T
     hit = jnp.isfinite(distance)
     travel = jnp.where(hit, distance, 0)
     local_directions = _into_frame(rotation, tuple(directions))
     point = tuple(c + travel * d for c, d in zip(camera, local_directions, strict=True))
-    normals = [_NORMAL[g.geom_type](point, size) for g in groups]
-    is_type = [geom_type == g.geom_type for g in groups]
-    normal = tuple(jnp.select(is_type, [n[i] for n in normals]) for i in range(3))
+    normal = tuple((q - jnp.clip(q, -half, half)) * k + c
+                   for q, half, k, c in zip(point, segment, curvature, constant, strict=True))
+    if any(g.geom_type == BOX for g in groups):
+        box_normal = _box_normal(point, size)
+        normal = tuple(jnp.where(geom_type == BOX, b, n) for b, n in zip(box_normal, normal, strict=True))
     cosine = _dot(normal, local_light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
     brightness = AMBIENT + DIFFUSE * jnp.maximum(cosine, 0)
     if checker_floor:
@@ -312,6 +310,49 @@ def _camera_arrays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndar
     return origin.astype(np.float32), directions.reshape(-1, 3).T.astype(np.float32)
 
 
+def _subset(groups: list[_Geoms], keep: np.ndarray) -> list[_Geoms]:
+    """The geoms of ``groups`` whose model id is marked in ``keep`` (ngeom,), empty groups dropped."""
+    parts = [(g, keep[g.ids]) for g in groups]
+    return [_Geoms(g.geom_type, g.ids[k], g.size[k], g.rgb[k]) for g, k in parts if k.any()]
+
+
+def _make_caster(mj_model: mujoco.MjModel, camera: Camera, resolution: int, checker_floor: bool):
+    """``cast(geom_xpos, geom_xmat) -> (distance (r,), geom id (r,), linear rgb (r, 3))`` for the
+    ``resolution^2`` rays of ``camera``, rows first; misses give inf, -1 and the background.
+
+    Geoms welded to the world never move: they are cast and shaded once, here, at the model's
+    pose (their entries in the arguments are not read), so each frame tests moving geoms only."""
+    groups = _visible_geoms(mj_model)
+    origin, directions = _camera_arrays(camera, resolution)
+    welded = mj_model.body_weldid[mj_model.geom_bodyid] == 0
+    static, moving = _subset(groups, welded), _subset(groups, ~welded)
+
+    def cast_groups(groups, geom_xpos, geom_xmat):
+        if not groups:
+            return (jnp.full(directions.shape[1], jnp.inf), jnp.full(directions.shape[1], -1, jnp.int32),
+                    jnp.broadcast_to(np.asarray(BACKGROUND_RGB, np.float32), (directions.shape[1], 3)))
+        scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
+        distance, nearest = _nearest_hits(groups, scene, directions, origin)
+        geom_ids = jnp.asarray(np.concatenate([g.ids for g in groups]), jnp.int32)
+        geom_id = jnp.where(jnp.isfinite(distance), jnp.take(geom_ids, nearest, mode="clip"), -1)
+        return distance, geom_id, _shade(groups, scene, directions, distance, nearest, checker_floor)
+
+    model_pose = mujoco.MjData(mj_model)
+    mujoco.mj_kinematics(mj_model, model_pose)
+    with jax.ensure_compile_time_eval():
+        static_hits = [np.asarray(x) for x in jax.jit(functools.partial(cast_groups, static))(
+            model_pose.geom_xpos.astype(np.float32), model_pose.geom_xmat.astype(np.float32))]
+
+    def cast(geom_xpos: jax.Array, geom_xmat: jax.Array):
+        distance, geom_id, rgb = cast_groups(moving, geom_xpos, geom_xmat)
+        static_distance, static_id, static_rgb = static_hits
+        nearer = static_distance < distance
+        return (jnp.where(nearer, static_distance, distance), jnp.where(nearer, static_id, geom_id),
+                jnp.where(nearer[:, None], static_rgb, rgb))
+
+    return cast
+
+
 def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
                   checker_floor: bool = True) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Builds ``render(geom_xpos f32[ngeom, 3], geom_xmat f32[ngeom, 3, 3] or [ngeom, 9]) ->
@@ -321,14 +362,10 @@ def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supe
     default renders 128x128 rays for a 32x32 image."""
     if size < 1 or supersample < 1:
         raise ValueError(f"size and supersample must be positive, got {size} and {supersample}")
-    groups = _visible_geoms(mj_model)
-    origin, directions = _camera_arrays(camera, size * supersample)
+    cast = _make_caster(mj_model, camera, size * supersample, checker_floor)
 
     def render(geom_xpos: jax.Array, geom_xmat: jax.Array) -> jax.Array:
-        scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
-        distance, nearest = _nearest_hits(groups, scene, directions, origin)
-        rgb = _shade(groups, scene, directions, distance, nearest, checker_floor)
-        rgb = rgb.reshape(size, supersample, size, supersample, 3).mean(axis=(1, 3))
+        rgb = cast(geom_xpos, geom_xmat)[2].reshape(size, supersample, size, supersample, 3).mean(axis=(1, 3))
         return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
 
     return render
@@ -340,14 +377,10 @@ def make_depth_and_ids(mj_model: mujoco.MjModel, camera: Camera,
     for the ray through each pixel's centre (the rays of ``camera_rays(camera, size)``): the id of
     the nearest visible geom and the distance to it from the camera, -1 and inf on a miss. This is
     what ``mj_ray`` computes, for checking the renderer against MuJoCo."""
-    groups = _visible_geoms(mj_model)
-    origin, directions = _camera_arrays(camera, size)
-    geom_ids = jnp.asarray(np.concatenate([g.ids for g in groups]), jnp.int32)
+    cast = _make_caster(mj_model, camera, size, checker_floor=False)
 
     def hits(geom_xpos: jax.Array, geom_xmat: jax.Array) -> tuple[jax.Array, jax.Array]:
-        scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
-        distance, nearest = _nearest_hits(groups, scene, directions, origin)
-        geom_id = jnp.where(jnp.isfinite(distance), geom_ids[nearest], -1)
+        distance, geom_id, _ = cast(geom_xpos, geom_xmat)
         return geom_id.reshape(size, size), distance.reshape(size, size)
 
     return hits
