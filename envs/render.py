@@ -6,15 +6,18 @@ with the geom's colour, a Lambert term from one fixed directional light and some
 light (planes optionally checkered); sub-pixels are box-filtered down to the output size.
 R3L rendered at 128x128 and anti-aliased down to 32x32, hence the default 4x4 sub-pixels.
 
-All rays of a pinhole camera share one origin, so every ray-geom test is done in the geom's
-own frame from one camera position per geom; each test is a closed-form entry distance, all
-geoms of a type are tested at once and the nearest hit is one reduction over geoms. The
-quadratics use the stable root (no cancellation between -b and the square root), which keeps
-float32 distances within about 1e-7 m of MuJoCo's float64 ``mj_ray``.
+All rays of a pinhole camera share one origin, so each ray-geom test is a closed-form entry
+distance written as per-geom terms (computed once per frame) and dot products of the ray
+direction with them; all geoms of a type are tested at once, rays on the minor axis, and the
+nearest hit is one reduction over geoms. Geoms welded to the world are cast once when the
+renderer is built. The quadratics use a cancellation-free discriminant and the stable root,
+so float32 distances stay within about 1e-7 m of MuJoCo's float64 ``mj_ray`` (typically;
+grazing rays are as sensitive as the float32 rounding of the pose allows).
 
 Which geoms are visible, and how planes are hit, follow ``mj_ray``: geoms with zero alpha (in
 their rgba, or in their material's rgba when they have one) are skipped, a plane is hit only
-from its front (+z) side and only within its size when the size is positive.
+from its front (+z) side and only within its size when the size is positive. Geom groups are
+not consulted: every visible geom is drawn.
 """
 
 from __future__ import annotations
