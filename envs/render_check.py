@@ -19,9 +19,9 @@ import jax
 import mujoco
 import numpy as np
 
-from envs.render import Camera, camera_rays, make_depth_and_ids
+from envs.render import TASK_CAMERAS, Camera, camera_rays, make_depth_and_ids
 
-DCLAW_LIKE_CAMERA = Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0)
+DCLAW_LIKE_CAMERA = TASK_CAMERAS["free_object"]
 
 _FINGER = """
 <body name="finger{i}" pos="{x:.4f} {y:.4f} 0.25" euler="0 0 {yaw:.4f}">
