@@ -94,7 +94,7 @@ def camera_rays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndarray
 
 @dataclasses.dataclass(frozen=True)
 class _Geoms:
-    """The visible geoms of one type: ids into the model, sizes and linear rgb colours."""
+    """The visible geoms of one type: ids into the model, sizes and rgb colours."""
 
     geom_type: int
     ids: np.ndarray
@@ -142,11 +142,6 @@ def _scale(a: Vec, factors) -> Vec:
 def _into_frame(rotation: jax.Array, vector: Vec) -> Vec:
     """``R^T x`` for rotations (..., 3, 3) and a vector broadcastable against ``rotation[..., 0, 0]``."""
     return tuple(_dot([rotation[..., j, i] for j in range(3)], vector) for i in range(3))
-
-
-def _out_of_frame(rotation: jax.Array, vector: Vec) -> Vec:
-    """``R x``, broadcasting like ``_into_frame``."""
-    return tuple(_dot([rotation[..., i, j] for j in range(3)], vector) for i in range(3))
 
 
 def _cross(a: Vec, b: Vec) -> Vec:
@@ -281,7 +276,7 @@ def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, o
 
 
 def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, checker_floor: bool):
-    """Linear rgb (r, 3) of each ray's hit: geom colour x (ambient + Lambert), planes checkered.
+    """rgb (r, 3) of each ray's hit: geom colour x (ambient + Lambert), planes checkered.
 
     Works in the hit geom's frame (the light too), with each ray's geom data fetched by one
     gather from a per-frame table and one from a constant table."""
