@@ -118,3 +118,12 @@ def test_visible_geom_of_unsupported_type_is_refused_by_name():
         '<mujoco><worldbody><geom name="can" type="cylinder" size="0.1 0.1"/></worldbody></mujoco>')
     with pytest.raises(ValueError, match="can"):
         make_renderer(mj_model, FRONT_CAMERA)
+
+
+def test_throughput_benchmark_runs_a_tiny_table():
+    from benchmarks.render_throughput import run, table
+
+    report = run("envs.render_check:dclaw_like", batches=(2,), sizes=(8,), supersamples=(1,),
+                 max_rays_per_chunk=64, min_seconds=0.0, with_opengl=False)
+    assert {r["method"] for r in report["rows"]} == {"jax_raycast", "mjx_ray"}
+    assert "| 8 | 1 | 2 |" in table(report)
