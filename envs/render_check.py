@@ -57,6 +57,7 @@ def dclaw_like_scene() -> mujoco.MjModel:
         for a, rgba in zip(np.deg2rad([0.0, 120.0, 240.0]), prong_colours, strict=True))
     xml = f"""
 <mujoco model="dclaw_like_primitives">
+  <compiler angle="radian"/>
   <worldbody>
     <light directional="true" pos="0 0 1" dir="0 0 -1"/>
     <geom name="floor" type="plane" size="0 0 0.05" rgba="0.85 0.85 0.8 1"/>
@@ -85,17 +86,17 @@ def dclaw_like() -> tuple[mujoco.MjModel, Camera]:
 
 def random_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -> np.ndarray:
     """A random configuration of any model: limited hinges and slides uniform in their range,
-    unlimited ones near qpos0, free bodies moved a few centimetres and turned anyhow."""
+    unlimited ones near qpos0, free bodies moved a few centimetres (up) and turned anyhow."""
     qpos = mj_model.qpos0.copy()
     for joint in range(mj_model.njnt):
-        start, kind = mj_model.jnt_qposadr[joint], mj_model.jnt_type[joint]
+        start, kind = mj_model.jnt_qposadr[joint], mujoco.mjtJoint(mj_model.jnt_type[joint])
         if kind in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
             low, high = mj_model.jnt_range[joint]
             limited = mj_model.jnt_limited[joint] and low < high
             qpos[start] = rng.uniform(low, high) if limited else qpos[start] + rng.normal(scale=0.5)
         else:
-            if kind == mujoco.mjtJoint.mjJNT_FREE:
-                qpos[start:start + 3] += rng.normal(scale=0.05, size=3)
+            if kind == mujoco.mjtJoint.mjJNT_FREE:  # up, not down: above a floor, it stays in sight
+                qpos[start:start + 3] += (*rng.normal(scale=0.05, size=2), rng.uniform(0, 0.08))
                 start += 3
             quaternion = rng.normal(size=4)
             qpos[start:start + 4] = quaternion / np.linalg.norm(quaternion)

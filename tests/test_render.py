@@ -11,9 +11,10 @@ from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene, mj_ray_agreem
 FRONT_CAMERA = Camera(lookat=(0.0, 0.0, 0.0), distance=1.0, azimuth=90.0, elevation=-20.0)
 
 # A red ball up-left, a green capsule (tilted) right, a blue box (rotated) low-centre, and an
-# invisible box right in front of the camera.
+# invisible box (alpha 0) right in front of the camera.
 HAND_PLACED_XML = """
 <mujoco>
+  <compiler angle="radian"/>
   <worldbody>
     <geom name="ball" type="sphere" pos="-0.15 0 0.12" size="0.06" rgba="1 0 0 1"/>
     <geom name="capsule" type="capsule" pos="0.2 0 0.05" size="0.04 0.08" euler="0 0.4 0" rgba="0 1 0 1"/>
@@ -63,8 +64,16 @@ def test_geoms_render_where_geometry_says(hand_placed):
         assert pixel[channel] > 60 and np.delete(pixel, channel).max() == 0, (name, pixel)
     background = np.round(np.asarray(BACKGROUND_RGB) * 255)
     assert np.array_equal(image[0, 0], background) and np.array_equal(image[-1, -1], background)
+
+
+def test_zero_alpha_geoms_are_invisible(hand_placed):
+    mj_model, (geom_xpos, geom_xmat) = hand_placed
+    opaque_ghost = mujoco.MjModel.from_xml_string(HAND_PLACED_XML.replace('rgba="1 1 1 0"', 'rgba="1 1 1 1"'))
     ghost_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, "ghost")
-    assert np.array_equal(image[_project(FRONT_CAMERA, geom_xpos[ghost_id], size)], background)
+    geom_id, _ = make_depth_and_ids(opaque_ghost, FRONT_CAMERA, size=16)(geom_xpos, geom_xmat)
+    assert (np.asarray(geom_id) == ghost_id).sum() > 10  # once visible, it covers part of the image
+    geom_id, _ = make_depth_and_ids(mj_model, FRONT_CAMERA, size=16)(geom_xpos, geom_xmat)
+    assert not (np.asarray(geom_id) == ghost_id).any()
 
 
 def test_vmap_and_flat_rotations_match_single_frames():

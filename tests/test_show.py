@@ -1,0 +1,21 @@
+"""Pictures of a scene: grids at the policy's size (upscaled) and at 256x256."""
+
+import numpy as np
+import pytest
+
+Image = pytest.importorskip("PIL.Image", reason="pictures need Pillow")
+
+from envs.show import image_grid, write_pictures  # noqa: E402
+
+
+def test_image_grid_tiles_row_by_row_with_gaps():
+    images = np.stack([np.full((4, 4, 3), value, np.uint8) for value in (10, 20, 30)])
+    grid = image_grid(images, columns=2, gap=1)
+    assert grid.shape == (9, 9, 3)
+    assert grid[0, 0, 0] == 10 and grid[0, 5, 0] == 20 and grid[5, 0, 0] == 30 and grid[8, 8, 0] == 255
+
+
+def test_pictures_of_random_states_are_written(tmp_path):
+    small, large = write_pictures("envs.render_check:dclaw_like", tmp_path, states=2, size=16)
+    with Image.open(small) as a, Image.open(large) as b:
+        assert a.size == b.size == (2 * 256 + 2, 256)
