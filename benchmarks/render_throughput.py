@@ -104,13 +104,14 @@ def _batched(render: Callable, rays_per_frame: int, batch: int, max_rays_per_chu
 
 
 def _time_calls(call: Callable[[], object], min_seconds: float) -> float:
-    """Seconds per call: the median of repeated calls lasting at least ``min_seconds`` in all."""
+    """Seconds per call: the fastest of repeated calls lasting at least ``min_seconds`` in all
+    (the least disturbed by other work on a shared machine)."""
     durations = []
     while sum(durations) < min_seconds or len(durations) < 3:
         start = time.perf_counter()
         call()
         durations.append(time.perf_counter() - start)
-    return float(np.median(durations))
+    return min(durations)
 
 
 def time_jax(render: Callable, poses, size: int, supersample: int, batch: int, max_rays_per_chunk: int,
