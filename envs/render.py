@@ -1,0 +1,392 @@
+"""Pixels inside XLA: a ray-cast renderer for MuJoCo scenes built from primitive geoms.
+
+A pinhole camera placed like MuJoCo's free camera casts one ray per sub-pixel through the
+scene's visible planes, spheres, capsules, ellipsoids and boxes; the nearest hit is shaded
+with the geom's colour, a Lambert term from one fixed directional light and some ambient
+light (planes optionally checkered); sub-pixels are box-filtered down to the output size.
+R3L rendered at 128x128 and anti-aliased down to 32x32, hence the default 4x4 sub-pixels.
+
+All rays of a pinhole camera share one origin, so each ray-geom test is a closed-form entry
+distance written as per-geom terms (computed once per frame) and dot products of the ray
+direction with them; all geoms of a type are tested at once, rays on the minor axis, and the
+nearest hit is one reduction over geoms. Geoms welded to the world are cast once when the
+renderer is built. The quadratics use a cancellation-free discriminant and the stable root,
+so float32 distances stay within about 1e-7 m of MuJoCo's float64 ``mj_ray`` (typically;
+grazing rays are as sensitive as the float32 rounding of the pose allows).
+
+Which geoms are visible, and how planes are hit, follow ``mj_ray``: geoms with zero alpha (in
+their rgba, or in their material's rgba when they have one) are skipped, a plane is hit only
+from its front (+z) side and only within its size when the size is positive. Geom groups are
+not consulted: every visible geom is drawn.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import operator
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+# Plain ints: comparing a jax array with a mujoco enum member gives a Python bool, not an array.
+PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX = (int(t) for t in (
+    mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
+    mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX))
+RENDERED_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX)
+
+LIGHT_DIRECTION = (0.3, -0.4, 1.0)  # towards the light, world frame; normalized below
+AMBIENT = 0.3
+DIFFUSE = 0.7
+BACKGROUND_RGB = (0.15, 0.16, 0.2)
+CHECKER_CELL_M = 0.04
+CHECKER_DARKENING = 0.75
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """MuJoCo free camera (``mjvCamera`` of type free): it looks at ``lookat`` from
+    ``distance`` metres, ``azimuth`` degrees about world z (0 looks along +x) and ``elevation``
+    degrees (negative looks down); ``fovy`` is the vertical field of view in degrees."""
+
+    lookat: tuple[float, float, float]
+    distance: float
+    azimuth: float
+    elevation: float
+    fovy: float = 45.0
+
+    def frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Camera position and its forward, up and right unit vectors (world, float64).
+
+        Same as ``mjv_updateCamera`` for a free camera, averaged over the two stereo eyes."""
+        azimuth, elevation = np.deg2rad(self.azimuth), np.deg2rad(self.elevation)
+        forward = np.array([np.cos(elevation) * np.cos(azimuth),
+                            np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+        up = np.array([-np.sin(elevation) * np.cos(azimuth),
+                       -np.sin(elevation) * np.sin(azimuth), np.cos(elevation)])
+        position = np.asarray(self.lookat, dtype=np.float64) - self.distance * forward
+        return position, forward, up, np.cross(forward, up)
+
+
+# The authors' free cameras per task (fovy 45, MuJoCo's default), from their variant specs.
+TASK_CAMERAS = {
+    "valve": Camera(lookat=(0.02, 0.004, 0.09), distance=0.30, azimuth=180.0, elevation=-50.0),
+    "beads": Camera(lookat=(0.0, 0.046, -0.016), distance=0.37, azimuth=90.0, elevation=-45.0),
+    "free_object": Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0),
+}
+
+
+def camera_rays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Origin (3,) and unit directions (resolution, resolution, 3) through pixel centres.
+
+    Row 0 is the top of the image and column 0 its left, as in ``mujoco.Renderer`` images."""
+    position, forward, up, right = camera.frame()
+    half_extent = np.tan(np.deg2rad(camera.fovy) / 2)
+    centres = (np.arange(resolution) + 0.5) / resolution * 2 - 1
+    across = centres[None, :, None] * half_extent * right
+    down = -centres[:, None, None] * half_extent * up
+    directions = forward + across + down
+    return position, directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Geoms:
+    """The visible geoms of one type: ids into the model, sizes and rgb colours."""
+
+    geom_type: int
+    ids: np.ndarray
+    size: np.ndarray
+    rgb: np.ndarray
+
+
+def _visible_geoms(mj_model: mujoco.MjModel) -> list[_Geoms]:
+    """Visible geoms grouped by type, with ``mj_ray``'s visibility rule; raises on a visible
+    geom of a type the renderer does not draw."""
+    material_alpha = np.append(mj_model.mat_rgba[:, 3], 1.0)[mj_model.geom_matid]
+    alpha = np.where(mj_model.geom_matid >= 0, material_alpha, mj_model.geom_rgba[:, 3])
+    visible = alpha > 0
+    unsupported = visible & ~np.isin(mj_model.geom_type, RENDERED_TYPES)
+    if unsupported.any():
+        names = [f"{mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) or f'#{i}'}"
+                 f" ({mujoco.mjtGeom(mj_model.geom_type[i]).name})" for i in np.flatnonzero(unsupported)]
+        raise ValueError("the renderer draws only planes, spheres, capsules, ellipsoids and boxes; "
+                         f"make these geoms invisible (rgba alpha 0) or change them: {', '.join(names)}")
+    groups = []
+    for geom_type in RENDERED_TYPES:
+        ids = np.flatnonzero(visible & (mj_model.geom_type == geom_type))
+        if ids.size:
+            groups.append(_Geoms(geom_type, ids, mj_model.geom_size[ids].astype(np.float32),
+                                 mj_model.geom_rgba[ids, :3].astype(np.float32)))
+    if not groups:
+        raise ValueError("the model has no visible geom to render")
+    return groups
+
+
+# Vectors are tuples of 2 or 3 broadcastable arrays (structure of arrays), never arrays with a
+# trailing axis of 3: every vector operation is then elementwise, and XLA fuses a whole
+# ray-geom test into one loop instead of a chain of tiny reductions (5x faster on CPU).
+Vec = tuple
+
+
+def _dot(a: Vec, b: Vec) -> jax.Array:
+    return functools.reduce(operator.add, (x * y for x, y in zip(a, b, strict=True)))
+
+
+def _scale(a: Vec, factors) -> Vec:
+    return tuple(x * f for x, f in zip(a, factors, strict=True))
+
+
+def _into_frame(rotation: jax.Array, vector: Vec) -> Vec:
+    """``R^T x`` for rotations (..., 3, 3) and a vector broadcastable against ``rotation[..., 0, 0]``."""
+    return tuple(_dot([rotation[..., j, i] for j in range(3)], vector) for i in range(3))
+
+
+def _cross(a: Vec, b: Vec) -> Vec:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+def _ball_entry(a, b, cross_squared, c, radius_squared) -> jax.Array:
+    """Near root of ``a t^2 + 2 b t + c = 0`` for a ray entering a ball from outside, inf on a
+    miss. Stable in float32: the discriminant ``b^2 - a c`` is passed as ``a r^2 - |p x v|^2``
+    (the ray's closest approach, no cancellation) and the near root is ``c / q``."""
+    discriminant = a * radius_squared - cross_squared
+    hit = (discriminant >= 0) & (c > 0) & (b < 0)
+    return jnp.where(hit, c / (jnp.sqrt(jnp.maximum(discriminant, 0)) - b), jnp.inf)
+
+
+# Entry distances (k, r) into the k geoms of one type, inf on a miss: m is the camera minus
+# each geom's centre (Vec of (k, 1)), rotation (k, 1, 3, 3) the geom frames, size (k, 1, 3)
+# their MuJoCo sizes, d the r unit ray directions (Vec of (1, r)); all in the world frame.
+# Rays are the minor axis so that XLA vectorizes over them; per-geom terms are written apart
+# from per-ray ones, which are mostly dot products with d.
+def _plane_entry(m, rotation, size, d):
+    p, v = _into_frame(rotation, m), _into_frame(rotation, d)
+    t = -p[2] / v[2]
+    half_x, half_y = (np.where(size[..., i] > 0, size[..., i], np.inf) for i in range(2))
+    within = (jnp.abs(p[0] + t * v[0]) <= half_x) & (jnp.abs(p[1] + t * v[1]) <= half_y)
+    return jnp.where((v[2] < 0) & (p[2] > 0) & within, t, jnp.inf)
+
+
+def _sphere_entry(m, rotation, size, d):
+    radius_squared = size[..., 0] ** 2
+    m_cross_d = _cross(m, d)
+    return _ball_entry(1.0, _dot(m, d), _dot(m_cross_d, m_cross_d), _dot(m, m) - radius_squared,
+                       radius_squared)
+
+
+def _ellipsoid_entry(m, rotation, size, d):
+    """The ellipsoid frame scaled by 1/size holds a unit ball."""
+    inverse_size = list(1 / np.moveaxis(size, -1, 0))
+    p, v = _scale(_into_frame(rotation, m), inverse_size), _scale(_into_frame(rotation, d), inverse_size)
+    p_cross_v = _cross(p, v)
+    return _ball_entry(_dot(v, v), _dot(p, v), _dot(p_cross_v, p_cross_v), _dot(p, p) - 1, 1.0)
+
+
+def _capsule_entry(m, rotation, size, d):
+    """A capsule is a finite cylinder capped by two balls. The cylinder is solved in the plane
+    across the axis u (w: the camera's offset from the axis line; the ray's closest approach to
+    that line is (d . (u x w)) / |d across u|). Where the ray enters the infinite cylinder
+    beyond an end, or starts inside it, only that end's ball can be hit first: one ball test."""
+    radius_squared, half_length = size[..., 0] ** 2, size[..., 1]
+    axis = tuple(rotation[..., i, 2] for i in range(3))
+    along = _dot(m, axis)
+    offset = tuple(m_i - along * u_i for m_i, u_i in zip(m, axis, strict=True))
+    d_along = _dot(d, axis)
+    side = _ball_entry(1 - d_along * d_along, _dot(offset, d), _dot(_cross(axis, offset), d) ** 2,
+                       _dot(offset, offset) - radius_squared, radius_squared)
+    height = jnp.where(jnp.isfinite(side), along + side * d_along, along)
+    end = jnp.where(height > 0, half_length, -half_length)
+    to_end = tuple(m_i - end * u_i for m_i, u_i in zip(m, axis, strict=True))
+    to_end_cross_d = _cross(to_end, d)
+    cap = _ball_entry(1.0, _dot(to_end, d), _dot(to_end_cross_d, to_end_cross_d),
+                      _dot(to_end, to_end) - radius_squared, radius_squared)
+    return jnp.minimum(jnp.where(jnp.abs(height) <= half_length, side, jnp.inf), cap)
+
+
+def _box_entry(m, rotation, size, d):
+    enter, leave = -jnp.inf, jnp.inf
+    halves = np.moveaxis(size, -1, 0)
+    for p_i, v_i, half in zip(_into_frame(rotation, m), _into_frame(rotation, d), halves, strict=True):
+        inverse = 1 / jnp.where(jnp.abs(v_i) < 1e-30, 1e-30, v_i)
+        to_low, to_high = (-half - p_i) * inverse, (half - p_i) * inverse
+        enter = jnp.maximum(enter, jnp.minimum(to_low, to_high))
+        leave = jnp.minimum(leave, jnp.maximum(to_low, to_high))
+    return jnp.where((enter <= leave) & (enter > 0), enter, jnp.inf)
+
+
+def _normal_coefficients(geom_type: int, size: np.ndarray) -> np.ndarray:
+    """(k, 9) constants of the outward normal, unnormalized, at a surface point q of the geom
+    frame: ``(q - clip(q, -segment, segment)) * curvature + constant`` for every type but the
+    box (whose normal is the axis of its largest scaled coordinate). For a ball, capsule or
+    ellipsoid that is q minus the nearest point of its core segment, scaled by 1/size^2."""
+    segment, curvature, constant = np.zeros_like(size), np.ones_like(size), np.zeros_like(size)
+    if geom_type == CAPSULE:
+        segment[:, 2] = size[:, 1]
+    elif geom_type == ELLIPSOID:
+        curvature = 1 / size**2
+    elif geom_type == PLANE:
+        curvature[:], constant[:, 2] = 0, 1
+    return np.concatenate([segment, curvature, constant], -1)
+
+
+def _box_normal(q, size):
+    scaled = [jnp.abs(q_i) / size[:, i] for i, q_i in enumerate(q)]
+    largest = jnp.maximum(scaled[0], jnp.maximum(scaled[1], scaled[2]))
+    return tuple(jnp.where(s == largest, jnp.sign(q_i), 0.0) for s, q_i in zip(scaled, q, strict=True))
+
+
+_ENTRY = {PLANE: _plane_entry, SPHERE: _sphere_entry, CAPSULE: _capsule_entry,
+          ELLIPSOID: _ellipsoid_entry, BOX: _box_entry}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Scene:
+    """The visible geoms of one frame, one entry per group: world positions (k, 3), rotations
+    (k, 3, 3), and the camera position in each geom's frame (a Vec of (k,))."""
+
+    positions: list[jax.Array]
+    rotations: list[jax.Array]
+    cameras: list[Vec]
+
+
+def _pose_scene(groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray) -> _Scene:
+    geom_xmat = jnp.reshape(geom_xmat, (-1, 3, 3))
+    positions = [geom_xpos[g.ids] for g in groups]
+    rotations = [geom_xmat[g.ids] for g in groups]
+    cameras = [_into_frame(r, tuple(origin[i] - x[:, i] for i in range(3)))
+               for x, r in zip(positions, rotations, strict=True)]
+    return _Scene(positions, rotations, cameras)
+
+
+def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, origin: np.ndarray):
+    """Distance (r,) to the nearest visible surface along each unit direction (3, r), inf on a
+    miss, and the index (r,) of the hit geom among all groups' geoms."""
+    rays = tuple(d[None, :] for d in directions)
+    distances = jnp.concatenate(
+        [_ENTRY[g.geom_type](tuple(origin[i] - x[:, i, None] for i in range(3)), r[:, None], g.size[:, None],
+                             rays)
+         for g, x, r in zip(groups, scene.positions, scene.rotations, strict=True)])
+    nearest = jnp.argmin(distances, axis=0)
+    if jax.default_backend() == "cpu":  # XLA:CPU: reading the minimum back is 3x faster than a min
+        return jnp.take_along_axis(distances, nearest[None], axis=0)[0], nearest
+    return jnp.min(distances, axis=0), nearest  # GPU: fused with the argmin into one pass
+
+
+def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, checker_floor: bool):
+    """rgb (r, 3) of each ray's hit: geom colour x (ambient + Lambert), planes checkered.
+
+    Works in the hit geom's frame (the light too), with each ray's geom data fetched by one
+    gather from a per-frame table and one from a constant table."""
+    light = np.asarray(LIGHT_DIRECTION, np.float32) / np.linalg.norm(LIGHT_DIRECTION)
+    rotations = jnp.concatenate(scene.rotations)
+    cameras = jnp.stack([jnp.concatenate(c) for c in zip(*scene.cameras, strict=True)], -1)
+    lights = jnp.stack(_into_frame(rotations, tuple(light)), -1)
+    posed = jnp.concatenate([rotations.reshape(-1, 9), cameras, lights], -1)
+    fixed = np.concatenate([np.concatenate([g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type),
+                                            _normal_coefficients(g.geom_type, g.size)], -1) for g in groups])
+    # jnp.take, not indexing: XLA:CPU runs the batched gather that vmap makes of it 6x faster.
+    posed, fixed = (jnp.take(table, nearest, axis=0, mode="clip") for table in (posed, jnp.asarray(fixed)))
+    rotation, camera, local_light = posed[:, :9].reshape(-1, 3, 3), posed[:, 9:12].T, posed[:, 12:].T
+    size, rgb, geom_type = fixed[:, :3], fixed[:, 3:6], fixed[:, 6]
+    segment, curvature, constant = fixed[:, 7:10].T, fixed[:, 10:13].T, fixed[:, 13:16].T
+    hit = jnp.isfinite(distance)
+    travel = jnp.where(hit, distance, 0)
+    local_directions = _into_frame(rotation, tuple(directions))
+    point = tuple(c + travel * d for c, d in zip(camera, local_directions, strict=True))
+    normal = tuple((q - jnp.clip(q, -half, half)) * k + c
+                   for q, half, k, c in zip(point, segment, curvature, constant, strict=True))
+    if any(g.geom_type == BOX for g in groups):
+        box_normal = _box_normal(point, size)
+        normal = tuple(jnp.where(geom_type == BOX, b, n) for b, n in zip(box_normal, normal, strict=True))
+    cosine = _dot(normal, local_light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
+    brightness = AMBIENT + DIFFUSE * jnp.maximum(cosine, 0)
+    if checker_floor:
+        cells = jnp.floor(point[0] / CHECKER_CELL_M) + jnp.floor(point[1] / CHECKER_CELL_M)
+        dark = (geom_type == PLANE) & (cells - 2 * jnp.floor(cells / 2) == 1)
+        brightness = jnp.where(dark, CHECKER_DARKENING * brightness, brightness)
+    return jnp.where(hit[:, None], rgb * brightness[:, None], np.asarray(BACKGROUND_RGB, np.float32))
+
+
+def _camera_arrays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ray origin (3,) and unit directions (3, resolution^2), float32, rows first."""
+    origin, directions = camera_rays(camera, resolution)
+    return origin.astype(np.float32), directions.reshape(-1, 3).T.astype(np.float32)
+
+
+def _subset(groups: list[_Geoms], keep: np.ndarray) -> list[_Geoms]:
+    """The geoms of ``groups`` whose model id is marked in ``keep`` (ngeom,), empty groups dropped."""
+    parts = [(g, keep[g.ids]) for g in groups]
+    return [_Geoms(g.geom_type, g.ids[k], g.size[k], g.rgb[k]) for g, k in parts if k.any()]
+
+
+def _make_caster(mj_model: mujoco.MjModel, camera: Camera, resolution: int, checker_floor: bool):
+    """``cast(geom_xpos, geom_xmat) -> (distance (r,), geom id (r,), linear rgb (r, 3))`` for the
+    ``resolution^2`` rays of ``camera``, rows first; misses give inf, -1 and the background.
+
+    Geoms welded to the world never move: they are cast and shaded once, here, at the model's
+    pose (their entries in the arguments are not read), so each frame tests moving geoms only."""
+    groups = _visible_geoms(mj_model)
+    origin, directions = _camera_arrays(camera, resolution)
+    welded = mj_model.body_weldid[mj_model.geom_bodyid] == 0
+    static, moving = _subset(groups, welded), _subset(groups, ~welded)
+
+    def cast_groups(groups, geom_xpos, geom_xmat):
+        if not groups:
+            return (jnp.full(directions.shape[1], jnp.inf), jnp.full(directions.shape[1], -1, jnp.int32),
+                    jnp.broadcast_to(np.asarray(BACKGROUND_RGB, np.float32), (directions.shape[1], 3)))
+        scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
+        distance, nearest = _nearest_hits(groups, scene, directions, origin)
+        geom_ids = jnp.asarray(np.concatenate([g.ids for g in groups]), jnp.int32)
+        geom_id = jnp.where(jnp.isfinite(distance), jnp.take(geom_ids, nearest, mode="clip"), -1)
+        return distance, geom_id, _shade(groups, scene, directions, distance, nearest, checker_floor)
+
+    model_pose = mujoco.MjData(mj_model)
+    mujoco.mj_kinematics(mj_model, model_pose)
+    with jax.ensure_compile_time_eval():
+        static_hits = [np.asarray(x) for x in jax.jit(functools.partial(cast_groups, static))(
+            model_pose.geom_xpos.astype(np.float32), model_pose.geom_xmat.astype(np.float32))]
+
+    def cast(geom_xpos: jax.Array, geom_xmat: jax.Array):
+        distance, geom_id, rgb = cast_groups(moving, geom_xpos, geom_xmat)
+        static_distance, static_id, static_rgb = static_hits
+        nearer = static_distance < distance
+        return (jnp.where(nearer, static_distance, distance), jnp.where(nearer, static_id, geom_id),
+                jnp.where(nearer[:, None], static_rgb, rgb))
+
+    return cast
+
+
+def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
+                  checker_floor: bool = True) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """Builds ``render(geom_xpos f32[ngeom, 3], geom_xmat f32[ngeom, 3, 3] or [ngeom, 9]) ->
+    uint8[size, size, 3]``, a pure function (jit, vmap and scan it freely).
+
+    Each output pixel averages ``supersample x supersample`` rays (a box filter), so the
+    default renders 128x128 rays for a 32x32 image."""
+    if size < 1 or supersample < 1:
+        raise ValueError(f"size and supersample must be positive, got {size} and {supersample}")
+    cast = _make_caster(mj_model, camera, size * supersample, checker_floor)
+
+    def render(geom_xpos: jax.Array, geom_xmat: jax.Array) -> jax.Array:
+        rgb = cast(geom_xpos, geom_xmat)[2].reshape(size, supersample, size, supersample, 3).mean(axis=(1, 3))
+        return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
+
+    return render
+
+
+def make_depth_and_ids(mj_model: mujoco.MjModel, camera: Camera,
+                       size: int = 32) -> Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]:
+    """Builds ``hits(geom_xpos, geom_xmat) -> (geom_id int32[size, size], distance f32[size, size])``
+    for the ray through each pixel's centre (the rays of ``camera_rays(camera, size)``): the id of
+    the nearest visible geom and the distance to it from the camera, -1 and inf on a miss. This is
+    what ``mj_ray`` computes, for checking the renderer against MuJoCo."""
+    cast = _make_caster(mj_model, camera, size, checker_floor=False)
+
+    def hits(geom_xpos: jax.Array, geom_xmat: jax.Array) -> tuple[jax.Array, jax.Array]:
+        distance, geom_id, _ = cast(geom_xpos, geom_xmat)
+        return geom_id.reshape(size, size), distance.reshape(size, size)
+
+    return hits
