@@ -1,14 +1,15 @@
 """Control steps per second of the D'Claw tasks, per physics engine and batch size, in one run.
 
     python -m benchmarks.env_throughput [--tasks valve beads free_object] [--batch-sizes 1 10 100 1000 4096]
-                                        [--min-time 1.0] [--out env_throughput.json]
+                                        [--min-time 1.0] [--mjx-max-batch N] [--out env_throughput.json]
 
 Columns, each at the environments' physics resolution (`envs.scene.FAST`):
   mjx          env.step on the MJX engine, jit(vmap) inside a lax.scan of control steps
   c            env.step on the C engine (mujoco.rollout through jax.pure_callback), same program
   python_loop  the baseline a user would write: MuJoCo C, a Python loop over envs, mj_step per env
   rollout      mujoco.rollout on all host threads with open-loop controls: the C engine's ceiling
-A control step is 0.1 s of simulated time (10 Hz). Compilation is excluded and reported apart.
+A control step is 0.1 s of simulated time (10 Hz), physics only (no pixels: see render_throughput).
+Compilation is excluded and reported apart.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def _repeat_until(run, min_time: float) -> tuple[float, int]:
 
 
 def time_env(task: str, engine: str, batch: int, steps_per_call: int, min_time: float) -> dict:
-    env = envs.load(task, physics=engine, num_envs=batch)
+    env = envs.load(task, physics=engine, num_envs=batch, image_size=None)
     keys = jax.random.split(jax.random.key(0), batch)
     states = jax.vmap(env.reset)(keys)
     actions = jax.random.uniform(jax.random.key(1), (steps_per_call, batch, env.action_size), minval=-1, maxval=1)
@@ -59,7 +60,7 @@ def time_env(task: str, engine: str, batch: int, steps_per_call: int, min_time: 
 
 
 def time_python_loop(task: str, batch: int, steps_per_call: int, min_time: float) -> dict:
-    env = envs.load(task, physics="c")
+    env = envs.load(task, physics="c", image_size=None)
     model, substeps = env.mj_model, env.config.options.substeps
     datas = [mujoco.MjData(model) for _ in range(batch)]
     start_qpos = np.asarray(env.reset(jax.random.key(0)).physics.qpos)
@@ -80,7 +81,7 @@ def time_python_loop(task: str, batch: int, steps_per_call: int, min_time: float
 
 
 def time_rollout(task: str, batch: int, steps_per_call: int, min_time: float) -> dict:
-    env = envs.load(task, physics="c")
+    env = envs.load(task, physics="c", image_size=None)
     model, substeps = env.mj_model, env.config.options.substeps
     threads = os.cpu_count() or 1
     datas = [mujoco.MjData(model) for _ in range(threads)]
@@ -116,6 +117,7 @@ def main() -> None:
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 10, 100, 1000, 4096])
     parser.add_argument("--columns", nargs="+", default=[*ENGINES, *BASELINES], choices=[*ENGINES, *BASELINES])
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds of timed calls per cell")
+    parser.add_argument("--mjx-max-batch", type=int, help="skip MJX above this batch (on a CPU, B=1000 takes minutes)")
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args()
     if min(args.batch_sizes) < 1:
@@ -123,13 +125,15 @@ def main() -> None:
 
     machine = {"platform": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
                "host": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-               "options": str(envs.load("valve").config.options)}
+               "options": str(envs.load("valve", image_size=None).config.options)}
     print(machine)
     print(f"{'task':<12} {'column':<12} {'batch':>6} {'steps/s':>12} {'latency ms':>11} {'compile s':>10}")
     results = []
     for task in args.tasks:
         for batch in args.batch_sizes:
             for column in args.columns:
+                if column == "mjx" and args.mjx_max_batch is not None and batch > args.mjx_max_batch:
+                    continue
                 r = measure(task, column, batch, args.min_time)
                 results.append(r)
                 compile_s = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"

@@ -43,7 +43,7 @@ def object_trajectories(
     task: str, options: PhysicsOptions, starts: np.ndarray, actions: np.ndarray, perturbation: float = 0.0
 ) -> np.ndarray:
     """(starts, steps, object qpos) under `options`, every start driven by the same actions."""
-    env = envs.load(task, physics="c", options=options, num_threads=1)
+    env = envs.load(task, physics="c", options=options, num_threads=1, image_size=None)
 
     def rollout(start):
         state = env.reset_to(jax.random.key(0), start + perturbation)
@@ -71,7 +71,7 @@ def deviation(task: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def contact_health(task: str, options: PhysicsOptions, starts: np.ndarray, actions: np.ndarray) -> dict:
     """Deepest penetration and fastest joint over every substep, with MuJoCo C stepped by hand."""
-    env = envs.load(task, physics="c", options=options)
+    env = envs.load(task, physics="c", options=options, image_size=None)
     model, data = env.mj_model, mujoco.MjData(env.mj_model)
     deepest, fastest = 0.0, 0.0
     for start in starts:

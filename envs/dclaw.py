@@ -17,9 +17,11 @@ FINGERS = ("FF", "MF", "TH")
 JOINT_NAMES = tuple(f"{f}J{j}" for f in FINGERS for j in range(3))
 NUM_JOINTS = len(JOINT_NAMES)
 
-# Finger bases sit 120 degrees apart on this radius, FF at 120 degrees in the claw's own frame.
+# Finger bases sit 120 degrees apart on this radius: FF at 60, MF at -60 and TH at 180 degrees
+# about the claw's axis (the authors' flipped and 30-degree-yawed mount, written out), so a camera
+# on the +x side looks between FF and MF.
 BASE_RADIUS = 0.062
-FINGER_ANGLES = (2 * math.pi / 3, 0.0, -2 * math.pi / 3)
+FINGER_ANGLES = (math.pi / 3, -math.pi / 3, math.pi)
 PLATE_TO_BASE = 0.010
 BASE_TO_J0 = 0.01425
 J0_TO_J1 = 0.0665

@@ -2,8 +2,8 @@
 
 `reset(key)` gives the training start, `reset_to(key, object_state)` an evaluation start, and
 `step(state, action)` one 0.1 s control step; `step` never resets. Batching is `jax.vmap` at the
-caller. Observations hold only what a robot has on board: `claw_qpos` and `last_action` (the
-renderer adds `pixels`); the object's state goes to `metrics`.
+caller. Observations hold only what a robot has on board: `pixels` from the task's camera,
+`claw_qpos` and `last_action`; the object's state goes to `metrics`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 from flax import struct
+from mujoco import mjx
 
 from envs import dclaw, physics
+from envs.render import make_renderer
 from envs.scene import FAST, PhysicsOptions, build_model
 from envs.task import Task
 
@@ -34,6 +36,9 @@ class State:
     info: dict[str, jax.Array]
 
 
+IMAGE_SIZES = (None, 16, 32, 64)
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """What `envs.load(name, **overrides)` may override.
@@ -42,21 +47,27 @@ class EnvConfig:
     num_envs: how many copies the caller will vmap; only `auto` reads it.
     options: the physics resolution (`envs.scene.FAST` unless you pass another PhysicsOptions).
     num_threads: host threads of the C engine (default: all cores).
+    image_size: side of the square `pixels` observation (16, 32 or 64), or None for no pixels.
+    supersample: rays per pixel side, box-filtered (4: 128x128 rays for 32x32, as the authors did).
     """
 
     physics: str = "auto"
     num_envs: int = 1
     options: PhysicsOptions = FAST
     num_threads: int | None = None
+    image_size: int | None = 32
+    supersample: int = 4
 
     def __post_init__(self):
         physics.choose_engine(self.physics, self.num_envs, "cpu")  # validates the name
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
         if not isinstance(self.options, PhysicsOptions):
-            raise TypeError(
-                f"options must be an envs.scene.PhysicsOptions, got {type(self.options).__name__}"
-            )
+            raise TypeError(f"options must be an envs.scene.PhysicsOptions, got {type(self.options).__name__}")
+        if self.image_size not in IMAGE_SIZES:
+            raise ValueError(f"image_size must be one of {IMAGE_SIZES}, got {self.image_size!r}")
+        if self.supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {self.supersample}")
 
 
 class Env:
@@ -69,6 +80,10 @@ class Env:
             self.mj_model, config.options.substeps, config.physics, config.num_envs, config.num_threads
         )
         self.eval_starts = task.eval_starts
+        self._render = None
+        if config.image_size is not None:
+            self._kinematics_model = mjx.put_model(self.mj_model)
+            self._render = make_renderer(self.mj_model, task.camera, config.image_size, config.supersample)
 
     @property
     def name(self) -> str:
@@ -123,7 +138,15 @@ class Env:
             "physics_diverged": ~(jnp.all(jnp.isfinite(phys.qpos)) & jnp.all(jnp.isfinite(phys.qvel))),
         }
         obs = {"claw_qpos": claw_qpos, "last_action": last_action}
+        if self._render is not None:
+            obs["pixels"] = self.render(phys.qpos)
         return State(physics=phys, obs=obs, reward=measures["true_reward"], metrics=metrics, info=info)
+
+    def render(self, qpos: jax.Array) -> jax.Array:
+        """uint8 (image_size, image_size, 3): the task's camera view of the state `qpos`."""
+        data = mjx.make_data(self._kinematics_model).replace(qpos=qpos)
+        data = mjx.kinematics(self._kinematics_model, data)
+        return self._render(data.geom_xpos, data.geom_xmat)
 
     @property
     def state_obs_size(self) -> int:

@@ -40,12 +40,13 @@ def _prong(i: int) -> str:
 
 
 def _wall(name: str, axis: int, sign: int) -> str:
-    # A visible box, and an invisible plane on its inner face that the object collides with.
+    # A visible box rising 4 cm above the floor, as high as the object (so the camera sees over the
+    # near wall), and an invisible plane on its inner face that the object collides with.
     centre, face, normal, size = [0.0, 0.0], [0.0, 0.0], [0, 0], ["0.155", "0.155"]
     centre[axis], face[axis], normal[axis], size[axis] = sign * 0.15, sign * WALL_FACE, -sign, "0.005"
     return (
         f'<geom name="{name}_box" type="box" size="{size[0]} {size[1]} 0.04" '
-        f'pos="{centre[0]} {centre[1]} {FLOOR_HEIGHT + 0.04}" rgba="0.6 0.45 0.3 1"/>'
+        f'pos="{centre[0]} {centre[1]} {FLOOR_HEIGHT}" rgba="0.6 0.45 0.3 1"/>'
         f'<geom name="{name}" type="plane" size="0.2 0.2 0.01" pos="{face[0]} {face[1]} {FLOOR_HEIGHT}" '
         f'zaxis="{normal[0]} {normal[1]} 0" rgba="0 0 0 0"/>'
     )

@@ -72,13 +72,6 @@ class Camera:
 
 
 # The authors' free cameras per task (fovy 45, MuJoCo's default), from their variant specs.
-TASK_CAMERAS = {
-    "valve": Camera(lookat=(0.02, 0.004, 0.09), distance=0.30, azimuth=180.0, elevation=-50.0),
-    "beads": Camera(lookat=(0.0, 0.046, -0.016), distance=0.37, azimuth=90.0, elevation=-45.0),
-    "free_object": Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0),
-}
-
-
 def camera_rays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Origin (3,) and unit directions (resolution, resolution, 3) through pixel centres.
 

@@ -19,9 +19,9 @@ import jax
 import mujoco
 import numpy as np
 
-from envs.render import TASK_CAMERAS, Camera, camera_rays, make_depth_and_ids
+from envs.render import Camera, camera_rays, make_depth_and_ids
 
-DCLAW_LIKE_CAMERA = TASK_CAMERAS["free_object"]
+DCLAW_LIKE_CAMERA = Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0)
 
 _FINGER = """
 <body name="finger{i}" pos="{x:.4f} {y:.4f} 0.25" euler="0 0 {yaw:.4f}">
@@ -104,7 +104,13 @@ def random_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -> np.ndarra
 
 
 def load_scene(spec: str) -> tuple[mujoco.MjModel, Camera]:
-    """``MODULE:FUNCTION`` -> what that function returns: ``(MjModel, Camera)``."""
+    """A task name (``valve``, ``beads``, ``free_object``) -> its model and camera; or
+    ``MODULE:FUNCTION`` -> what that function returns: ``(MjModel, Camera)``."""
+    import envs
+
+    if spec in envs.TASKS:
+        env = envs.load(spec, physics="c", image_size=None)
+        return env.mj_model, env.task.camera
     module, _, function = spec.partition(":")
     return getattr(importlib.import_module(module), function)()
 
@@ -169,7 +175,7 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="envs.render_check:dclaw_like",
-                        help="MODULE:FUNCTION returning (MjModel, Camera)")
+                        help="a task name, or MODULE:FUNCTION returning (MjModel, Camera)")
     parser.add_argument("--states", type=int, default=100)
     parser.add_argument("--size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)

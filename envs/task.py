@@ -9,18 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.render import Camera
 from envs.scene import SceneSpec
-
-
-@dataclasses.dataclass(frozen=True)
-class Camera:
-    """MuJoCo free-camera placement (degrees for angles), as the authors framed each task."""
-
-    lookat: tuple[float, float, float]
-    distance: float
-    azimuth: float
-    elevation: float
-    fovy: float = 45.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +25,7 @@ class Task:
 
     name: str
     scene: SceneSpec
-    camera: Camera
+    camera: Camera  # the authors' free camera for the task
     goal: np.ndarray
     initial_object_state: np.ndarray
     eval_starts: np.ndarray

@@ -20,7 +20,8 @@ NUM_EVAL_STARTS = {"valve": 8, "beads": 8, "free_object": 15}
 
 @pytest.fixture(scope="module", params=TASK_NAMES)
 def env(request):
-    return envs.load(request.param, physics="c")
+    """Without pixels: these tests are about dynamics, and rendering would dominate their time."""
+    return envs.load(request.param, physics="c", image_size=None)
 
 
 def rollout(env, state, actions):
@@ -35,16 +36,21 @@ def test_mujoco_and_mjx_are_a_matching_pair():
     assert metadata.version("mujoco") == metadata.version("mujoco-mjx") == mujoco.__version__
 
 
-def test_declared_shapes_and_dtypes(env):
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_declared_shapes_and_dtypes(name):
+    env = envs.load(name, physics="c", image_size=16, supersample=2)
     state = jax.jit(env.reset)(jax.random.key(0))
-    state = jax.jit(env.step)(state, jnp.zeros(9))
+    state = jax.jit(jax.vmap(env.step))(jax.tree.map(lambda x: x[None], state), jnp.zeros((1, 9)))
+    state = jax.tree.map(lambda x: x[0], state)
+    assert state.obs["pixels"].shape == (16, 16, 3) and state.obs["pixels"].dtype == jnp.uint8
+    assert len(np.unique(np.asarray(state.obs["pixels"]).reshape(-1, 3), axis=0)) > 10, "a blank image"
     assert state.obs["claw_qpos"].shape == (9,) and state.obs["claw_qpos"].dtype == jnp.float32
     assert state.obs["last_action"].shape == (9,) and state.obs["last_action"].dtype == jnp.float32
     assert state.metrics["state_obs"].shape == (STATE_OBS_SIZE[env.name],) == (env.state_obs_size,)
     assert state.reward.shape == () and state.metrics["success"].dtype == jnp.bool_
     assert env.task.object_state_size == OBJECT_STATE_SIZE[env.name]
     assert state.physics.qpos.shape == (env.mj_model.nq,) and state.physics.qvel.shape == (env.mj_model.nv,)
-    assert set(state.obs) == {"claw_qpos", "last_action"}, "object state must never enter the observation"
+    assert set(state.obs) == {"pixels", "claw_qpos", "last_action"}, "object state must never enter the observation"
 
 
 def object_in_bounds(name, object_qpos):
@@ -110,15 +116,15 @@ def scripted_travel(env, steps=120):
 
 
 def test_scripted_sweep_turns_the_valve():
-    assert abs(scripted_travel(envs.load("valve", physics="c"))[0]) > 0.5
+    assert abs(scripted_travel(envs.load("valve", physics="c", image_size=None))[0]) > 0.5
 
 
 def test_scripted_sweep_moves_beads():
-    assert np.abs(scripted_travel(envs.load("beads", physics="c"))).max() > 0.01
+    assert np.abs(scripted_travel(envs.load("beads", physics="c", image_size=None))).max() > 0.01
 
 
 def test_scripted_sweep_pushes_the_free_object():
-    travel = scripted_travel(envs.load("free_object", physics="c"))
+    travel = scripted_travel(envs.load("free_object", physics="c", image_size=None))
     rotation = abs(float(free_object.yaw_of(jnp.asarray([1.0, 0, 0, 0]) + travel[3:7])))
     assert np.linalg.norm(travel[:2]) > 0.005 or rotation > 0.2
 
@@ -145,7 +151,7 @@ def test_goal_is_success_and_measure_zero(env):
 
 
 def test_angles_wrap_into_zero_pi():
-    env = envs.load("valve", physics="c")
+    env = envs.load("valve", physics="c", image_size=None)
     measure = jax.vmap(lambda a: env.task.measures(a[None])["eval_measure"])
     angles = jnp.array([-jnp.pi / 2 + 2 * jnp.pi, -jnp.pi / 2 - 4 * jnp.pi, jnp.pi / 2, 7.0])
     np.testing.assert_allclose(measure(angles), [0, 0, np.pi, abs(np.angle(np.exp(1j * (7 + np.pi / 2))))],
@@ -167,7 +173,7 @@ def test_engines_agree_on_scripted_actions():
     for name in TASK_NAMES:
         runs = []
         for engine in ("c", "mjx"):
-            env = envs.load(name, physics=engine)
+            env = envs.load(name, physics=engine, image_size=None)
             final_qpos = jax.jit(lambda s, env=env: rollout(env, s, actions)[0].physics.qpos)
             runs.append(final_qpos(env.reset(jax.random.key(0))))
         np.testing.assert_allclose(runs[0], runs[1], atol=2e-2, err_msg=name)
@@ -175,7 +181,7 @@ def test_engines_agree_on_scripted_actions():
 
 
 def test_step_compiles_once():
-    env = envs.load("valve", physics="c")
+    env = envs.load("valve", physics="c", image_size=16, supersample=1)
     traces = []
 
     def counted_step(state, action):
@@ -190,7 +196,7 @@ def test_step_compiles_once():
 
 
 def test_episodic_wrapper_resets_every_period():
-    env = Episodic(envs.load("free_object", physics="c"), period=5)
+    env = Episodic(envs.load("free_object", physics="c", image_size=None), period=5)
     actions = jnp.asarray(scripted.finger_sweep(12))
     _, trajectory = jax.jit(lambda s: rollout(env, s, actions))(env.reset(jax.random.key(0)))
     after = jax.jit(lambda s: rollout(env, s, actions)[0])(env.reset(jax.random.key(0)))
@@ -209,10 +215,12 @@ def test_unknown_task_lists_the_valid_ones():
 
 
 def test_unknown_override_lists_the_valid_ones():
-    with pytest.raises(ValueError, match="unknown override.*frame_skip.*valid: num_envs"):
+    with pytest.raises(ValueError, match="unknown override.*frame_skip.*valid: image_size, num_envs"):
         envs.load("valve", frame_skip=5)
     with pytest.raises(ValueError, match="unknown physics engine"):
         envs.load("valve", physics="bullet")
+    with pytest.raises(ValueError, match="image_size must be one of"):
+        envs.load("valve", image_size=48)
 
 
 def test_bad_actions_fail_at_trace_time(env):
@@ -227,8 +235,8 @@ def test_bad_actions_fail_at_trace_time(env):
 
 @pytest.mark.parametrize("num_threads", [1, 3, 16])
 def test_c_engine_thread_pool_of_any_size_steps_any_batch(num_threads):
-    env = envs.load("valve", physics="c", num_threads=num_threads)
-    reference = envs.load("valve", physics="c", num_threads=1)
+    env = envs.load("valve", physics="c", num_threads=num_threads, image_size=None)
+    reference = envs.load("valve", physics="c", num_threads=1, image_size=None)
     for batch in (1, 2, 5):
         states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), batch))
         actions = jnp.tile(jnp.asarray(scripted.finger_sweep(1)), (batch, 1))
