@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,7 +48,7 @@ WORLD = f"""
 
 SCENE = SceneSpec(
     mount_pos=(0.0, 0.02, 0.25),
-    mount_yaw=3.74,
+    mount_yaw=math.pi / 6,
     world_xml=WORLD,
     # Beads stay in order on the rod, so only neighbours touch, and only the end beads reach a stop.
     pairs=claw_object_pairs(BEADS)

@@ -80,9 +80,9 @@ class Env:
             self.mj_model, config.options.substeps, config.physics, config.num_envs, config.num_threads
         )
         self.eval_starts = task.eval_starts
+        self._kinematics_model = mjx.put_model(self.mj_model)
         self._render = None
         if config.image_size is not None:
-            self._kinematics_model = mjx.put_model(self.mj_model)
             self._render = make_renderer(self.mj_model, task.camera, config.image_size, config.supersample)
 
     @property
@@ -142,11 +142,14 @@ class Env:
             obs["pixels"] = self.render(phys.qpos)
         return State(physics=phys, obs=obs, reward=measures["true_reward"], metrics=metrics, info=info)
 
+    def geom_poses(self, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """World positions (ngeom, 3) and orientations (ngeom, 3, 3) of every geom at `qpos`."""
+        data = mjx.kinematics(self._kinematics_model, mjx.make_data(self._kinematics_model).replace(qpos=qpos))
+        return data.geom_xpos, data.geom_xmat
+
     def render(self, qpos: jax.Array) -> jax.Array:
         """uint8 (image_size, image_size, 3): the task's camera view of the state `qpos`."""
-        data = mjx.make_data(self._kinematics_model).replace(qpos=qpos)
-        data = mjx.kinematics(self._kinematics_model, data)
-        return self._render(data.geom_xpos, data.geom_xmat)
+        return self._render(*self.geom_poses(qpos))
 
     @property
     def state_obs_size(self) -> int:

@@ -1,17 +1,28 @@
-"""Goal images: a user's own photos of success, the real-robot path, where goal images are all
-a user provides.
+"""Goal examples for VICE, random-state images for the VAE, and a user's own goal photos.
 
-``load_goal_images(folder, size)`` reads every PNG or JPEG in a folder, centre-crops it to a
-square, resizes it with anti-aliasing to the policy's image size and returns a uint8 batch; a
-file that is not a readable 3-channel image stops it with one error naming every such file.
+* ``make_goal_examples(task, key, n)``: simulated observations of success, collected the way the
+  authors collected theirs (paper section 4.7, facts section 4.7).
+* ``make_random_state_images(task, key, n)``: observations of random states, for VAE pretraining.
+* ``save_examples`` / ``load_examples``: the same batches as ``.npz``, checked on load.
+* ``load_goal_images(folder, size)``: the real-robot path, where goal images are all a user
+  provides: every PNG or JPEG in a folder, centre-cropped to a square and resized with
+  anti-aliasing; a file that is not a readable 3-channel image stops it with one error naming
+  every such file.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from PIL import Image, UnidentifiedImageError
+
+import envs
+from envs import beads, free_object
+from envs.env import Env, State
+from envs.task import Task, angle_distance
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -62,3 +73,130 @@ def load_goal_images(folder: str | Path, size: int = 32) -> np.ndarray:
         listing = "\n  ".join(problems)
         raise GoalImageError(f"{len(problems)} bad goal image file(s) in {folder}:\n  {listing}")
     return np.stack(images)
+
+
+# The authors' thresholds for keeping a state as a goal example (tighter than, or as tight as,
+# each task's success test, which an example must also pass): valve and free-object yaw within
+# 0.15 rad, free-object position within 3.5 cm, every bead within 1.5 cm.
+def _near_goal(task: Task, metrics: dict[str, jax.Array]) -> jax.Array:
+    if task.name == "valve":
+        return metrics["eval_measure"] < 0.15
+    if task.name == "beads":
+        return jnp.all(jnp.abs(metrics["bead_positions"] - beads.NOMINAL_X - beads.GOAL) < 0.015, axis=-1)
+    pose = metrics["object_pose"]
+    position_error = jnp.linalg.norm(pose[..., :2] - free_object.GOAL[:2], axis=-1)
+    return (position_error < 0.035) & (angle_distance(pose[..., 2], free_object.GOAL[2]) < 0.15)
+
+
+HOLD_STEPS = 4  # each random claw command is held this many control steps
+DECISIONS = 25  # commands per rollout
+
+
+def _random_claw_rollouts(env: Env, key: jax.Array, starts: jax.Array) -> State:
+    """From each start, DECISIONS random claw commands held HOLD_STEPS steps each (the authors'
+    way of varying the fingers); returns the state after every command, (starts, DECISIONS, ...)."""
+
+    def rollout(key, start):
+        key_reset, key_actions = jax.random.split(key)
+        commands = jax.random.uniform(key_actions, (DECISIONS, env.action_size), minval=-1, maxval=1)
+
+        def decide(state, command):
+            state = jax.lax.fori_loop(0, HOLD_STEPS, lambda _, s: env.step(s, command), state)
+            return state, state
+
+        return jax.lax.scan(decide, env.reset_to(key_reset, start), commands)[1]
+
+    keys = jax.random.split(key, starts.shape[0])
+    return jax.jit(jax.vmap(rollout))(keys, starts)
+
+
+def _flatten(states: State, chosen: np.ndarray) -> State:
+    """Rows `chosen` of states batched as (rollouts, decisions, ...)."""
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[chosen], states)
+
+
+def goal_states(env: Env, key: jax.Array, n: int, max_rollouts: int = 4096) -> State:
+    """`n` states of success (a batch), collected as the authors collected goal examples: the
+    object started near the goal (valve +-0.05 rad, free object +-1 cm and +-0.05 rad, beads
+    +-1 cm), the claw driven by random held commands, and every state kept whose object is still
+    within the authors' goal thresholds and passes the task's success test."""
+    jitter = {"valve": 0.05, "beads": 0.01, "free_object": np.array([0.01, 0.01, 0.05])}[env.name]
+    rollouts = max(1, -(-2 * n // DECISIONS))
+    while True:
+        key, key_starts, key_rollouts, key_pick = jax.random.split(key, 4)
+        noise = jax.random.uniform(key_starts, (rollouts, env.task.object_state_size), minval=-1, maxval=1)
+        states = _random_claw_rollouts(env, key_rollouts, env.task.goal + noise * jitter)
+        keep = np.asarray(_near_goal(env.task, states.metrics) & states.metrics["success"]).reshape(-1)
+        if keep.sum() >= n:
+            return _flatten(states, np.asarray(jax.random.choice(key_pick, np.flatnonzero(keep), (n,), replace=False)))
+        if rollouts >= max_rollouts:
+            raise RuntimeError(f"{env.name}: only {keep.sum()} goal examples in {rollouts * DECISIONS} states")
+        rollouts *= 2
+
+
+def random_states(env: Env, key: jax.Array, n: int) -> State:
+    """`n` random states: the object drawn from the task's start distribution, the fingers moved
+    by random held commands for a random number of decisions."""
+    key_starts, key_rollouts, key_pick = jax.random.split(key, 3)
+    starts = jax.vmap(env.task.sample_start)(jax.random.split(key_starts, n))
+    states = _random_claw_rollouts(env, key_rollouts, starts)
+    decision = np.asarray(jax.random.randint(key_pick, (n,), 0, DECISIONS))
+    return _flatten(states, np.arange(n) * DECISIONS + decision)
+
+
+def observation_batch(states: State, pixel_env: Env) -> dict[str, np.ndarray]:
+    """What a learner sees of a batch of states: pixels (rendered by `pixel_env`), claw_qpos,
+    last_action, and state_obs for the state-observation ablation."""
+    pixels = jax.jit(jax.vmap(pixel_env.render))(states.physics.qpos)
+    return {name: np.asarray(x) for name, x in
+            {"pixels": pixels, **states.obs, "state_obs": states.metrics["state_obs"]}.items()}
+
+
+def _envs(task: str, overrides: dict) -> tuple[Env, Env]:
+    """The task without pixels, to simulate, and with them, to render only the states kept."""
+    return envs.load(task, **{**overrides, "image_size": None}), envs.load(task, **overrides)
+
+
+def make_goal_examples(task: str, key: jax.Array, n: int = 200, **env_overrides) -> dict[str, np.ndarray]:
+    """`n` observations of success (see `goal_states`) as numpy arrays with n rows."""
+    env, pixel_env = _envs(task, env_overrides)
+    return observation_batch(goal_states(env, key, n), pixel_env)
+
+
+def make_random_state_images(task: str, key: jax.Array, n: int, **env_overrides) -> dict[str, np.ndarray]:
+    """`n` observations of random states (see `random_states`), for VAE pretraining; the last
+    entries of `state_obs` (the object's features) label them for probes."""
+    env, pixel_env = _envs(task, env_overrides)
+    return observation_batch(random_states(env, key, n), pixel_env)
+
+
+def save_examples(path: str | Path, examples: dict[str, np.ndarray]) -> Path:
+    path = Path(path)
+    np.savez_compressed(path, **examples)
+    return path
+
+
+def load_examples(path: str | Path, task: str, image_size: int = 32) -> dict[str, np.ndarray]:
+    """The observation batch saved by `save_examples`, checked against what `task` observes."""
+    expected = {
+        "pixels": ((image_size, image_size, 3), np.uint8),
+        "claw_qpos": ((9,), np.float32),
+        "last_action": ((9,), np.float32),
+        "state_obs": ((envs.load(task, physics="c", image_size=None).state_obs_size,), np.float32),
+    }
+    try:
+        with np.load(path) as stored:
+            examples = {name: stored[name] for name in stored.files}
+    except (OSError, ValueError) as error:
+        raise GoalImageError(f"{path}: not a readable .npz of examples ({error})") from None
+    problems = [f"missing {name}" for name in expected if name not in examples]
+    for name, (shape, dtype) in expected.items():
+        if name in examples and (examples[name].shape[1:] != shape or examples[name].dtype != dtype):
+            problems.append(f"{name} is {examples[name].dtype}{list(examples[name].shape)}, "
+                            f"expected {np.dtype(dtype)}[n, {', '.join(map(str, shape))}]")
+    counts = {len(examples[name]) for name in expected if name in examples}
+    if len(counts) > 1:
+        problems.append(f"the arrays hold different numbers of examples: {sorted(counts)}")
+    if problems:
+        raise GoalImageError(f"{path}: not {task} examples at {image_size}x{image_size}: " + "; ".join(problems))
+    return examples

@@ -1,7 +1,10 @@
-"""Pictures to look at: PNG grids of what the renderer makes of random states of a scene, at
-the policy's size (upscaled, nearest, so each pixel shows) and at 256x256 from the same camera.
+"""Pictures to look at: PNG grids of what the renderer makes of states, at the policy's size
+(upscaled, nearest, so each pixel shows) and at 256x256 from the same camera.
 
-    python -m envs.show --out DIR [--scene MODULE:FUNCTION] [--states 8] [--size 32]
+    python -m envs.show --task free_object --out DIR [--states 8] [--size 32]
+        random states, goal examples and every evaluation start of a task
+    python -m envs.show --scene MODULE:FUNCTION --out DIR
+        random configurations of any primitive-geom scene
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import mujoco
 import numpy as np
 from PIL import Image
 
+import envs
+from envs import goals
 from envs.render import make_renderer
 from envs.render_check import load_scene, random_qpos
 from envs.video import upscale
@@ -60,16 +65,53 @@ def write_pictures(scene: str, out: Path, states: int = 8, size: int = 32, seed:
     return paths
 
 
+def task_states(task: str, states: int, seed: int) -> dict[str, np.ndarray]:
+    """qpos batches of a task worth looking at: random states, goal examples, evaluation starts."""
+    env = envs.load(task, physics="c", image_size=None)
+    key_random, key_goal = jax.random.split(jax.random.key(seed))
+    eval_starts = jax.vmap(env.reset_to)(jax.random.split(key_goal, len(env.eval_starts)), env.eval_starts)
+    return {
+        "random_states": np.asarray(goals.random_states(env, key_random, states).physics.qpos),
+        "goal_examples": np.asarray(goals.goal_states(env, key_goal, states).physics.qpos),
+        "eval_starts": np.asarray(eval_starts.physics.qpos),
+    }
+
+
+def write_task_pictures(task: str, out: Path, states: int = 8, size: int = 32, seed: int = 0) -> list[Path]:
+    """Writes ``<task>_<kind>_<size>px.png`` and ``<task>_<kind>_256px.png`` for each kind of
+    `task_states`, the same states at both sizes."""
+    out.mkdir(parents=True, exist_ok=True)
+    env = envs.load(task, physics="c", image_size=None)
+    paths = []
+    for kind, qpos in task_states(task, states, seed).items():
+        poses = jax.jit(jax.vmap(env.geom_poses))(qpos)
+        for resolution, supersample in [(size, 4), (LARGE_SIZE, 1)]:
+            render = make_renderer(env.mj_model, env.task.camera, resolution, supersample)
+            images = np.asarray(jax.jit(jax.vmap(render))(*poses))
+            path = out / f"{task}_{kind}_{resolution}px.png"
+            grid = image_grid(upscale(images, max(LARGE_SIZE // resolution, 1)), columns=min(len(images), 4))
+            Image.fromarray(grid).save(path)
+            paths.append(path)
+    return paths
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--scene", default="envs.render_check:dclaw_like",
-                        help="MODULE:FUNCTION returning (MjModel, Camera)")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--task", choices=list(envs.TASKS))
+    source.add_argument("--scene", help="MODULE:FUNCTION returning (MjModel, Camera)")
     parser.add_argument("--states", type=int, default=8)
-    parser.add_argument("--size", type=int, default=32)
+    parser.add_argument("--size", type=int, default=32, choices=[16, 32, 64])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    for path in write_pictures(args.scene, args.out, args.states, args.size, args.seed):
+    if args.states < 1:
+        parser.error("--states must be >= 1")
+    if args.scene:
+        paths = write_pictures(args.scene, args.out, args.states, args.size, args.seed)
+    else:
+        paths = write_task_pictures(args.task or "free_object", args.out, args.states, args.size, args.seed)
+    for path in paths:
         print(path)
 
 

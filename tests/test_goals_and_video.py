@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
+from PIL import Image
 
-Image = pytest.importorskip("PIL.Image", reason="goal images and videos need Pillow")
-
-from envs.goals import GoalImageError, load_goal_images  # noqa: E402
-from envs.video import write_video  # noqa: E402
+from envs.goals import GoalImageError, load_goal_images
+from envs.video import write_video
 
 
 def _photo(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -59,3 +58,46 @@ def test_gif_holds_every_frame_upscaled(tmp_path):
 def test_video_refuses_float_frames(tmp_path):
     with pytest.raises(ValueError, match="uint8"):
         write_video(np.zeros((2, 8, 8, 3), np.float32), tmp_path / "x.gif")
+
+
+@pytest.mark.parametrize("task", ["valve", "beads", "free_object"])
+def test_goal_examples_satisfy_the_success_test(task, tmp_path):
+    import jax
+
+    import envs
+    from envs import dclaw, goals
+
+    env = envs.load(task, physics="c", image_size=None)
+    states = goals.goal_states(env, jax.random.key(0), n=12)
+    assert np.all(np.asarray(states.metrics["success"]))
+    claw = np.asarray(states.physics.qpos[:, : dclaw.NUM_JOINTS])
+    assert np.ptp(claw, axis=0).max() > 0.1, "the fingers should vary between examples"
+
+    examples = goals.observation_batch(states, envs.load(task, physics="c", image_size=16, supersample=1))
+    assert examples["pixels"].shape == (12, 16, 16, 3) and examples["pixels"].dtype == np.uint8
+    path = goals.save_examples(tmp_path / "goals.npz", examples)
+    loaded = goals.load_examples(path, task, image_size=16)
+    for name, value in examples.items():
+        np.testing.assert_array_equal(loaded[name], value)
+    with pytest.raises(GoalImageError, match="pixels is uint8\\[12, 16, 16, 3\\], expected uint8\\[n, 32, 32, 3\\]"):
+        goals.load_examples(path, task, image_size=32)
+
+
+def test_random_state_images_cover_the_start_distribution():
+    import jax
+
+    from envs import goals
+
+    batch = goals.make_random_state_images("valve", jax.random.key(0), n=16, physics="c", image_size=16, supersample=1)
+    assert batch["pixels"].shape == (16, 16, 16, 3)
+    angle = np.arctan2(batch["state_obs"][:, -1], batch["state_obs"][:, -2])
+    assert np.ptp(angle) > 2.0
+
+
+def test_corrupt_example_file_is_refused(tmp_path):
+    from envs import goals
+
+    path = tmp_path / "broken.npz"
+    path.write_bytes(b"not a zip")
+    with pytest.raises(GoalImageError, match="not a readable .npz"):
+        goals.load_examples(path, "valve")

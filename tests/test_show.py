@@ -1,11 +1,9 @@
 """Pictures of a scene: grids at the policy's size (upscaled) and at 256x256."""
 
 import numpy as np
-import pytest
+from PIL import Image
 
-Image = pytest.importorskip("PIL.Image", reason="pictures need Pillow")
-
-from envs.show import image_grid, write_pictures  # noqa: E402
+from envs.show import image_grid, write_pictures
 
 
 def test_image_grid_tiles_row_by_row_with_gaps():
@@ -19,3 +17,14 @@ def test_pictures_of_random_states_are_written(tmp_path):
     small, large = write_pictures("envs.render_check:dclaw_like", tmp_path, states=2, size=16)
     with Image.open(small) as a, Image.open(large) as b:
         assert a.size == b.size == (2 * 256 + 2, 256)
+
+
+def test_task_pictures_show_random_states_goals_and_starts(tmp_path):
+    from envs.show import write_task_pictures
+
+    paths = write_task_pictures("valve", tmp_path, states=2, size=16)
+    assert sorted(p.name for p in paths) == sorted(
+        f"valve_{kind}_{size}px.png" for kind in ("random_states", "goal_examples", "eval_starts") for size in (16, 256)
+    )
+    with Image.open(tmp_path / "valve_eval_starts_256px.png") as grid:
+        assert grid.size == (4 * 256 + 3 * 2, 2 * 256 + 2)  # eight starts, four a row
