@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.scene import SceneSpec, claw_object_pairs
+from envs.scene import SceneSpec, claw_object_pairs, prong_names, three_prongs
 from envs.task import Camera, Task, angle_distance
 
 GOAL = np.array([0.0, 0.0, -math.pi / 2], np.float32)
@@ -18,24 +18,18 @@ WALL_FACE = 0.145  # inner faces of the walls: the arena is 29 x 29 cm
 POSITION_SCALE = 0.25  # m, the paper's normalisation of the position error in the pose distance
 SUCCESS_POSE_DISTANCE = 0.15  # the paper's Fig. 4 threshold
 START_RANGE = 0.08
-PRONG_COLOURS = ("0.85 0.15 0.15 1", "0.15 0.7 0.2 1", "0.15 0.3 0.85 1")
-PRONGS = tuple(f"object_prong{i}" for i in range(3))
+PRONGS = prong_names("object")
+PRONG_TIPS = tuple(f"object_tip{i}" for i in range(3))
 WALLS = tuple(f"wall_{side}" for side in ("px", "nx", "py", "ny"))
 
 
-PRONG_TIPS = tuple(f"object_tip{i}" for i in range(3))
-
-
-def _prong(i: int) -> str:
-    angle = 2 * math.pi * i / 3
-    c, s = math.cos(angle), math.sin(angle)
+def _prong_tips() -> str:
     # Only the outer end of a prong can reach a wall, and a sphere there (invisible, massless) meets
     # a plane in one contact where the capsule needs two.
-    return (
-        f'<geom name="{PRONGS[i]}" type="capsule" size="0.019 0.033" pos="{0.038 * c:.5f} {0.038 * s:.5f} 0.019" '
-        f'zaxis="{c:.5f} {s:.5f} 0" friction="0.2 0.005 0.0001" rgba="{PRONG_COLOURS[i]}"/>'
-        f'<geom name="{PRONG_TIPS[i]}" type="sphere" size="0.019" pos="{0.071 * c:.5f} {0.071 * s:.5f} 0.019" '
-        f'mass="0" rgba="0 0 0 0"/>'
+    return "".join(
+        f'<geom name="{name}" type="sphere" size="0.019" pos="{0.071 * math.cos(2 * math.pi * i / 3):.5f} '
+        f'{0.071 * math.sin(2 * math.pi * i / 3):.5f} 0.019" mass="0" rgba="0 0 0 0"/>'
+        for i, name in enumerate(PRONG_TIPS)
     )
 
 
@@ -58,7 +52,7 @@ WORLD = f"""
     {"".join(_wall(name, axis, sign) for name, (axis, sign) in zip(WALLS, ((0, 1), (0, -1), (1, 1), (1, -1))))}
     <body name="object" pos="0 0 {REST_HEIGHT}">
       <freejoint name="object"/>
-      {"".join(_prong(i) for i in range(3))}
+      {three_prongs("object", radius=0.019, half_length=0.033, height=0.019)}{_prong_tips()}
     </body>"""
 
 SCENE = SceneSpec(

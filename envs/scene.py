@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import mujoco
 
@@ -53,6 +54,27 @@ class SceneSpec:
     mount_yaw: float
     world_xml: str
     pairs: tuple[tuple[str, str], ...]
+
+
+PRONG_COLOURS = ("0.85 0.15 0.15 1", "0.15 0.7 0.2 1", "0.15 0.3 0.85 1")  # red, green, blue: the yaw shows
+
+
+def prong_names(prefix: str) -> tuple[str, ...]:
+    return tuple(f"{prefix}_prong{i}" for i in range(3))
+
+
+def three_prongs(prefix: str, radius: float, half_length: float, height: float, extra: str = "") -> str:
+    """Three horizontal capsules 120 degrees apart, each centred 3.8 cm out from the body's axis at
+    `height`, coloured red, green and blue; `extra` is added to each geom's attributes."""
+    geoms = []
+    for i, (name, colour) in enumerate(zip(prong_names(prefix), PRONG_COLOURS)):
+        c, s = math.cos(2 * math.pi * i / 3), math.sin(2 * math.pi * i / 3)
+        geoms.append(
+            f'<geom name="{name}" type="capsule" size="{radius} {half_length}" '
+            f'pos="{0.038 * c:.5f} {0.038 * s:.5f} {height}" zaxis="{c:.5f} {s:.5f} 0" '
+            f'friction="0.2 0.005 0.0001" rgba="{colour}" {extra}/>'
+        )
+    return "".join(geoms)
 
 
 def claw_object_pairs(object_geoms: tuple[str, ...]) -> tuple[tuple[str, str], ...]:

@@ -8,23 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.scene import SceneSpec, claw_object_pairs
+from envs.scene import SceneSpec, claw_object_pairs, prong_names, three_prongs
 from envs.task import Camera, Task, angle_distance
 
 GOAL_ANGLE = -math.pi / 2
 SUCCESS_ANGLE = math.radians(15)
-PRONG_COLOURS = ("0.85 0.15 0.15 1", "0.15 0.7 0.2 1", "0.15 0.3 0.85 1")
-PRONGS = tuple(f"valve_prong{i}" for i in range(3))
-
-
-def _prong(i: int) -> str:
-    angle = 2 * math.pi * i / 3
-    c, s = math.cos(angle), math.sin(angle)
-    # A horizontal capsule pointing radially out from the hinge axis.
-    return (
-        f'<geom name="{PRONGS[i]}" type="capsule" size="0.021 0.035" pos="{0.038 * c:.5f} {0.038 * s:.5f} 0.054" '
-        f'zaxis="{c:.5f} {s:.5f} 0" mass="0.13" friction="0.2 0.005 0.0001" rgba="{PRONG_COLOURS[i]}"/>'
-    )
+PRONGS = prong_names("valve")
 
 
 WORLD = f"""
@@ -34,7 +23,7 @@ WORLD = f"""
       <joint name="valve" type="hinge" axis="0 0 1" damping="0.02" armature="0.001"/>
       <geom name="valve_hub" type="capsule" size="0.02 0.0075" pos="0 0 0.054" mass="0.086"
             friction="0.2 0.005 0.0001" rgba="0.9 0.9 0.9 1"/>
-      {"".join(_prong(i) for i in range(3))}
+      {three_prongs("valve", radius=0.021, half_length=0.035, height=0.054, extra='mass="0.13"')}
     </body>"""
 
 SCENE = SceneSpec(
