@@ -1,0 +1,157 @@
+"""Static hyper-parameters of the learners: one frozen dataclass, outside the train-state pytree.
+
+Defaults are the bold values of the paper's hyper-parameter table (Appendix B). Where the authors'
+code used another value, the field's comment says so; the code's behaviour is kept as an option only
+where it changes results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class ObsSpec:
+    """What the learner's observation dict holds (trailing shapes; batch axes come first).
+
+    `image_key` names a uint8 HxWx3 image that goes through a conv encoder; `None` means no image
+    (the state-observation ablation, or latents of the frozen VAE). `vector_dims` lists the float
+    vectors concatenated after the encoder, in order.
+    """
+
+    image_key: str | None = "pixels"
+    image_shape: tuple[int, int, int] = (32, 32, 3)
+    vector_dims: tuple[tuple[str, int], ...] = (("claw_qpos", 9), ("last_action", 9))
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        image = () if self.image_key is None else (self.image_key,)
+        return image + tuple(name for name, _ in self.vector_dims)
+
+
+PROPRIOCEPTION = (("claw_qpos", 9), ("last_action", 9))
+
+
+def pixel_obs_spec(image_size: int = 32) -> ObsSpec:
+    """Pixels plus proprioception: what every pixel method of the paper observes."""
+    return ObsSpec("pixels", (image_size, image_size, 3), PROPRIOCEPTION)
+
+
+def latent_obs_spec(latent_dim: int) -> ObsSpec:
+    """The frozen VAE's latent mean in place of pixels, plus proprioception."""
+    return ObsSpec(None, (0, 0, 0), (("latent", latent_dim),) + PROPRIOCEPTION)
+
+
+def state_obs_spec(state_dim: int) -> ObsSpec:
+    """One flat 'state' vector (the state-observation ablation and toy tasks)."""
+    return ObsSpec(None, (0, 0, 0), (("state", state_dim),))
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    # What actor and critic observe; None: `Config.obs`. `latent_obs_spec` for the frozen VAE.
+    obs: ObsSpec | None = None
+    conv_filters: tuple[int, ...] = (64, 64, 64)
+    hidden: tuple[int, ...] = (512, 512)
+    num_critics: int = 2
+    learning_rate: float = 3e-4
+    discount: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    initial_alpha: float = 1.0
+    # None: the automatic target -|A| (Haarnoja et al. 2018b, Sec. 5).
+    target_entropy: float | None = None
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class VICEConfig:
+    conv_filters: tuple[int, ...] = (64, 64, 64)
+    hidden: tuple[int, ...] = (512, 512)
+    learning_rate: float = 1e-4
+    # Per class: each VICE step sees `batch_size` goal examples and `batch_size` replay images, as
+    # in the authors' code (128 + 128).
+    batch_size: int = 128
+    steps_per_epoch: int = 5
+    # 'images_and_labels' is mixup as published (Zhang et al. 2018) and as the paper says; the
+    # authors' code assigned the mixed images to a misspelled variable, so only the labels were
+    # mixed: 'labels_only' reproduces that. 'none' turns mixup off.
+    mixup: Literal["images_and_labels", "labels_only", "none"] = "images_and_labels"
+
+
+@dataclasses.dataclass(frozen=True)
+class RNDConfig:
+    # What target and predictor observe; None: `Config.obs` (the authors': the policy's keys).
+    obs: ObsSpec | None = None
+    conv_filters: tuple[int, ...] = (16, 32, 64)
+    # The paper's bold value; the authors' code used (256, 256).
+    hidden: tuple[int, ...] = (512, 512)
+    embedding_dim: int = 512
+    # The paper's bold value; the authors' code used 1e-4.
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    # Every weight and bias of the frozen target is redrawn from N(0, target_init_std**2), as in
+    # the authors' code; the predictor keeps Flax's default initialisation.
+    target_init_std: float = 0.1
+    # 'paper': error / running std of the raw error (Algorithm 1). 'authors': the running std is
+    # estimated from already-normalised errors (its fixed point is sqrt of the raw std) and the
+    # reward is clipped to [0, reward_clip].
+    normalization: Literal["paper", "authors"] = "paper"
+    reward_clip: float = 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    conv_filters: tuple[int, ...] = (64, 64, 32)
+    # Transposed convs of the decoder (each stride 2), then one 3-channel stride-1 conv to logits.
+    deconv_filters: tuple[int, ...] = (64, 64, 32)
+    latent_dim: int = 16
+    beta: float = 0.5
+    learning_rate: float = 1e-4
+    batch_size: int = 256
+    # 'bernoulli' (the authors' choice, default): sigmoid cross-entropy against pixels in [0, 1].
+    # 'gaussian': squared error with fixed std `gaussian_std` on the sigmoid mean.
+    likelihood: Literal["bernoulli", "gaussian"] = "bernoulli"
+    gaussian_std: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything static the learners need; override with `dataclasses.replace`.
+
+    `obs` is the environment's observation; VICE and the VAE read its image, SAC and RND read it
+    unless their own `obs` overrides it.
+    """
+
+    obs: ObsSpec = ObsSpec()
+    action_dim: int = 9
+    sac: SACConfig = SACConfig()
+    vice: VICEConfig = VICEConfig()
+    rnd: RNDConfig = RNDConfig()
+    vae: VAEConfig = VAEConfig()
+    # Update coefficient of the running std estimates that normalise the VICE and RND rewards.
+    reward_scale_coefficient: float = 0.99
+    reward_scale_floor: float = 1e-3
+
+    @property
+    def sac_obs(self) -> ObsSpec:
+        return self.obs if self.sac.obs is None else self.sac.obs
+
+    @property
+    def rnd_obs(self) -> ObsSpec:
+        return self.obs if self.rnd.obs is None else self.rnd.obs
+
+
+def tiny(config: Config = Config()) -> Config:
+    """The same learners at toy sizes: for tests and CPU smoke runs, never for results."""
+    return dataclasses.replace(
+        config,
+        sac=dataclasses.replace(config.sac, conv_filters=(4, 4), hidden=(16, 16), batch_size=8),
+        vice=dataclasses.replace(config.vice, conv_filters=(4, 4), hidden=(16,), batch_size=8),
+        rnd=dataclasses.replace(config.rnd, conv_filters=(4, 4), hidden=(16,), embedding_dim=8, batch_size=8),
+        vae=dataclasses.replace(
+            config.vae, conv_filters=(4, 4, 4), deconv_filters=(4, 4, 4), latent_dim=4, batch_size=8
+        ),
+    )

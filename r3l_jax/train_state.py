@@ -1,0 +1,157 @@
+"""The one train state of R3L's learners, its builders, and save/restore.
+
+`TrainState` holds, for the forward (task) policy and the perturbation controller, a `PolicyState`:
+its SAC agent, its own RND pair and VICE classifier where the method has them (the authors kept
+one of each per policy), its replay buffer and its reward normalisers. The frozen VAE, two
+overflow-safe counters and the rng key complete it. Which learners exist is data
+(`PolicyLearners`), so every method of the paper is one `make_train_state` call; absent learners
+are `None`, which is an empty pytree. The iteration adds the environment state beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import orbax.checkpoint as ocp
+from flax import struct
+
+from r3l_jax import counters, rnd, sac, vae, vice
+from r3l_jax.config import Config
+from r3l_jax.replay import Replay, ReplayState
+from r3l_jax.running_stats import RunningScale, init_running_scale
+
+
+@struct.dataclass
+class PolicyState:
+    sac: sac.SACState
+    rnd: rnd.RNDState | None
+    vice: vice.VICEState | None
+    replay: ReplayState
+    vice_reward_scale: RunningScale
+    rnd_reward_scale: RunningScale
+
+
+@struct.dataclass
+class TrainState:
+    forward: PolicyState
+    perturb: PolicyState | None
+    vae: vae.VAEState | None
+    env_steps: counters.UInt64
+    grad_steps: counters.UInt64
+    key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyLearners:
+    """Which reward learners a policy owns: its VICE classifier, its RND pair."""
+
+    vice: bool
+    rnd: bool
+
+
+R3L_FORWARD = PolicyLearners(vice=True, rnd=True)
+R3L_PERTURB = PolicyLearners(vice=False, rnd=True)
+
+
+class Networks(NamedTuple):
+    """Static modules and optimizers of every learner (not part of the pytree)."""
+
+    sac: sac.SACNetworks
+    vice: vice.VICENetworks | None
+    rnd: rnd.RNDNetworks | None
+    vae: vae.VAENetworks | None
+
+
+class Updates(NamedTuple):
+    sac: Any
+    vice: Any
+    rnd: Any
+    vae: Any
+
+
+def make_networks(
+    config: Config, *, with_vice: bool = True, with_rnd: bool = True, with_vae: bool = False
+) -> Networks:
+    return Networks(
+        sac.make_networks(config),
+        vice.make_networks(config) if with_vice else None,
+        rnd.make_networks(config) if with_rnd else None,
+        vae.make_networks(config) if with_vae else None,
+    )
+
+
+def make_updates(networks: Networks, config: Config) -> Updates:
+    """Each learner's `make_update`, for the learners that exist."""
+
+    def maybe(module, nets):
+        return None if nets is None else module.make_update(nets, config)
+
+    return Updates(
+        sac.make_update(networks.sac, config),
+        maybe(vice, networks.vice),
+        maybe(rnd, networks.rnd),
+        maybe(vae, networks.vae),
+    )
+
+
+def make_policy_state(
+    networks: Networks, config: Config, replay: Replay, learners: PolicyLearners, key: jax.Array
+) -> PolicyState:
+    key_sac, key_rnd, key_vice = jax.random.split(key, 3)
+    for name, wanted, nets in (("vice", learners.vice, networks.vice), ("rnd", learners.rnd, networks.rnd)):
+        if wanted and nets is None:
+            raise ValueError(f"a policy needs {name}, but make_networks was called without it")
+    return PolicyState(
+        sac=sac.init(networks.sac, config, key_sac),
+        rnd=rnd.init(networks.rnd, config, key_rnd) if learners.rnd else None,
+        vice=vice.init(networks.vice, config, key_vice) if learners.vice else None,
+        replay=replay.init(),
+        vice_reward_scale=init_running_scale(),
+        rnd_reward_scale=init_running_scale(),
+    )
+
+
+def make_train_state(
+    networks: Networks,
+    config: Config,
+    replay: Replay,
+    key: jax.Array,
+    *,
+    forward: PolicyLearners = R3L_FORWARD,
+    perturb: PolicyLearners | None = R3L_PERTURB,
+    vae_state: vae.VAEState | None = None,
+) -> TrainState:
+    """A fresh train state (R3L's learners by default). Pure in `key`, so `jax.vmap` over seeds works.
+
+    `vae_state` is a pretrained VAE (`vae.pretrain`) to keep frozen, or None for no VAE.
+    """
+    key_forward, key_perturb, key_rest = jax.random.split(key, 3)
+    return TrainState(
+        forward=make_policy_state(networks, config, replay, forward, key_forward),
+        perturb=None
+        if perturb is None
+        else make_policy_state(networks, config, replay, perturb, key_perturb),
+        vae=vae_state,
+        env_steps=counters.zero(),
+        grad_steps=counters.zero(),
+        key=key_rest,
+    )
+
+
+def save(directory: str, state: TrainState) -> None:
+    """Write the whole train state (buffers, optimizer states, counters, key) with orbax.
+
+    Orbax writes into a temporary directory and renames it when complete, so a crash leaves no
+    half-written checkpoint. `directory` must not exist yet.
+    """
+    with ocp.StandardCheckpointer() as checkpointer:
+        checkpointer.save(directory, state)
+
+
+def restore(directory: str, like: TrainState) -> TrainState:
+    """Read a train state saved by `save`; `like` (e.g. a fresh `make_train_state`) gives its structure."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+    with ocp.StandardCheckpointer() as checkpointer:
+        return checkpointer.restore(directory, abstract)

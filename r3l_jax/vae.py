@@ -1,0 +1,196 @@
+"""beta-VAE (Kingma & Welling 2013; Higgins et al. 2017) whose frozen encoder mean is the
+representation R3L's actor and critic use.
+
+Loss (paper Appendix B.3): the negative ELBO
+    L = E_q(z|x)[-log p(x|z)] + beta KL(q(z|x) || N(0, I)),
+with one reparameterised sample of z and the KL in closed form (the authors' code used the
+single-sample estimate of the KL; the closed form has the same expectation and less variance).
+The likelihood is Bernoulli by default (sigmoid cross-entropy against pixels in [0, 1], as the
+authors'), or Gaussian with a fixed std (`VAEConfig.likelihood`). Unlike the authors' code, no
+LeakyReLU is applied to the decoder's output logits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from r3l_jax.config import Config
+from r3l_jax.gradients import any_nonfinite, gradient_step
+from r3l_jax.networks import ConvTrunk
+from r3l_jax.vice import sigmoid_cross_entropy
+
+Params = Any
+
+
+class VAE(nn.Module):
+    """Conv encoder -> (mean, log-variance); dense + transposed convs -> per-pixel logits."""
+
+    conv_filters: tuple[int, ...]
+    deconv_filters: tuple[int, ...]
+    latent_dim: int
+    image_shape: tuple[int, int, int]
+
+    def setup(self):
+        self.trunk = ConvTrunk(self.conv_filters)
+        self.to_moments = nn.Dense(2 * self.latent_dim)
+        downsample = 2 ** len(self.deconv_filters)
+        self.base_shape = (
+            self.image_shape[0] // downsample,
+            self.image_shape[1] // downsample,
+            self.conv_filters[-1],
+        )
+        self.from_latent = nn.Dense(int(np.prod(self.base_shape)))
+        self.deconvs = [
+            nn.ConvTranspose(f, (3, 3), strides=(2, 2), padding="SAME") for f in self.deconv_filters
+        ]
+        self.to_logits = nn.Conv(self.image_shape[-1], (3, 3), padding="SAME")
+
+    def encode(self, pixels: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean, log_var = jnp.split(self.to_moments(self.trunk(pixels)), 2, axis=-1)
+        return mean, log_var
+
+    def decode(self, z: jax.Array) -> jax.Array:
+        x = nn.leaky_relu(self.from_latent(z)).reshape(z.shape[:-1] + self.base_shape)
+        for deconv in self.deconvs:
+            x = nn.leaky_relu(deconv(x))
+        return self.to_logits(x)
+
+    def __call__(self, pixels: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        mean, log_var = self.encode(pixels)
+        z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(key, mean.shape)
+        return self.decode(z), mean, log_var
+
+
+@struct.dataclass
+class VAEState:
+    params: Params
+    opt_state: optax.OptState
+
+
+@dataclasses.dataclass(frozen=True)
+class VAENetworks:
+    vae: VAE
+    optimizer: optax.GradientTransformation
+
+
+def make_networks(config: Config) -> VAENetworks:
+    vae = config.vae
+    if config.obs.image_key is None:
+        raise ValueError("the VAE encodes images, but the config's ObsSpec has no image_key")
+    shape = config.obs.image_shape
+    if shape[0] % 2 ** len(vae.deconv_filters) or shape[1] % 2 ** len(vae.deconv_filters):
+        raise ValueError(f"VAE needs image sides divisible by {2 ** len(vae.deconv_filters)}, got {shape}")
+    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape)
+    return VAENetworks(net, optax.adam(vae.learning_rate))
+
+
+def init(networks: VAENetworks, key: jax.Array) -> VAEState:
+    key_params, key_sample = jax.random.split(key)
+    params = networks.vae.init(key_params, jnp.zeros((1,) + networks.vae.image_shape, jnp.uint8), key_sample)
+    return VAEState(params, networks.optimizer.init(params))
+
+
+def gaussian_kl(mean: jax.Array, log_var: jax.Array) -> jax.Array:
+    """KL(N(mean, exp(log_var)) || N(0, I)) = 0.5 sum(mean^2 + exp(log_var) - 1 - log_var)."""
+    return 0.5 * jnp.sum(jnp.square(mean) + jnp.exp(log_var) - 1.0 - log_var, axis=-1)
+
+
+def reconstruction_nll(
+    logits: jax.Array, pixels: jax.Array, likelihood: str, gaussian_std: float
+) -> jax.Array:
+    """-log p(x|z) summed over pixels; x = pixels / 255 in [0, 1]."""
+    target = pixels.astype(jnp.float32) / 255.0
+    if likelihood == "bernoulli":
+        nll = sigmoid_cross_entropy(logits, target)
+    else:
+        std = gaussian_std
+        nll = (
+            0.5 * jnp.square((jax.nn.sigmoid(logits) - target) / std)
+            + jnp.log(std)
+            + 0.5 * jnp.log(2 * jnp.pi)
+        )
+    return jnp.sum(nll, axis=(-3, -2, -1))
+
+
+def make_losses(networks: VAENetworks, config: Config) -> Callable[..., tuple[jax.Array, Any]]:
+    vae = config.vae
+
+    def loss(params, pixels, key):
+        """Negative ELBO, batch mean: reconstruction NLL + beta KL (module docstring)."""
+        logits, mean, log_var = networks.vae.apply(params, pixels, key)
+        nll = reconstruction_nll(logits, pixels, vae.likelihood, vae.gaussian_std)
+        kl = gaussian_kl(mean, log_var)
+        return jnp.mean(nll + vae.beta * kl), (jnp.mean(nll), jnp.mean(kl))
+
+    return loss
+
+
+def make_update(networks: VAENetworks, config: Config) -> Callable[..., tuple[VAEState, dict]]:
+    """`update(state, pixels, key) -> (state, metrics)`: one ELBO step on a batch of uint8 images."""
+    loss_fn = make_losses(networks, config)
+    shape = networks.vae.image_shape
+
+    def update(state: VAEState, pixels: jax.Array, key: jax.Array):
+        if pixels.shape[1:] != shape:
+            raise ValueError(f"VAE images have shape {pixels.shape}, config expects (batch, {shape})")
+        params, opt_state, loss, (nll, kl) = gradient_step(
+            loss_fn, networks.optimizer, state.params, state.opt_state, pixels, key
+        )
+        metrics = {
+            "vae/loss": loss,
+            "vae/reconstruction": nll,
+            "vae/kl": kl,
+            "vae/nonfinite": any_nonfinite(loss),
+        }
+        return VAEState(params, opt_state), metrics
+
+    return update
+
+
+def encode(networks: VAENetworks, params: Params, pixels: jax.Array) -> jax.Array:
+    """The latent mean: the frozen representation (no sampling)."""
+    return networks.vae.apply(params, pixels, method=VAE.encode)[0]
+
+
+def encode_observation(networks: VAENetworks, params: Params, obs: dict, image_key: str = "pixels") -> dict:
+    """The observation with its image replaced by 'latent' (matches `config.latent_obs_spec`)."""
+    latent = jax.lax.stop_gradient(encode(networks, params, obs[image_key]))
+    return {"latent": latent, **{k: v for k, v in obs.items() if k != image_key}}
+
+
+def pretrain(
+    networks: VAENetworks,
+    config: Config,
+    state: VAEState,
+    images: jax.Array,
+    key: jax.Array,
+    num_steps: int,
+) -> tuple[VAEState, dict[str, np.ndarray]]:
+    """Train on a fixed set of random-state images (uniform minibatches with replacement).
+
+    A host loop over one jitted step: the pretraining happens once, before RL, and a Python loop
+    avoids the slow conv-inside-a-loop path of XLA:CPU. Returns the state and per-step metrics.
+    """
+    update = make_update(networks, config)
+    batch_size = min(config.vae.batch_size, images.shape[0])
+
+    @jax.jit
+    def step(state, images, key):
+        key_batch, key_update = jax.random.split(key)
+        index = jax.random.randint(key_batch, (batch_size,), 0, images.shape[0])
+        return update(state, images[index], key_update)
+
+    history = []
+    for step_key in jax.random.split(key, num_steps):
+        state, metrics = step(state, images, step_key)
+        history.append(metrics)
+    return state, {k: np.asarray([m[k] for m in history]) for k in history[0]}
