@@ -194,3 +194,22 @@ def pretrain(
         state, metrics = step(state, images, step_key)
         history.append(metrics)
     return state, {k: np.asarray([m[k] for m in history]) for k in history[0]}
+
+
+def linear_probe_r2(
+    train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, ridge: float = 1e-3
+) -> np.ndarray:
+    """Held-out R^2 per target of a ridge-regularised affine map from features to targets.
+
+    R^2 = 1 - sum (y - y^)^2 / sum (y - mean_train(y))^2, computed on the test set.
+    """
+
+    def with_bias(x):
+        return np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
+
+    design = with_bias(np.asarray(train_x, np.float64))
+    gram = design.T @ design + ridge * len(design) * np.eye(design.shape[1])
+    weights = np.linalg.solve(gram, design.T @ np.asarray(train_y, np.float64))
+    residual = np.asarray(test_y) - with_bias(np.asarray(test_x, np.float64)) @ weights
+    total = np.asarray(test_y) - np.asarray(train_y).mean(axis=0)
+    return 1.0 - np.sum(residual**2, axis=0) / np.sum(total**2, axis=0)

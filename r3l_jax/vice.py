@@ -139,3 +139,9 @@ def make_reward(networks: VICENetworks, config: Config) -> Callable[[Params, dic
         return networks.classifier.apply(params, obs[networks.image_key])
 
     return reward
+
+
+def roc_auc(positive_scores: jax.Array, negative_scores: jax.Array) -> jax.Array:
+    """Area under the ROC curve: P(score of a positive > score of a negative), ties counting half."""
+    diff = positive_scores[:, None] - negative_scores[None, :]
+    return jnp.mean((diff > 0) + 0.5 * (diff == 0))

@@ -1,0 +1,88 @@
+"""beta-VAE: KL and likelihoods by hand, the loss by hand (jitted and not), pretraining lowers the
+loss, the frozen encoding is deterministic, and the linear probe."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.synthetic_images import clock_hand_images
+from r3l_jax import vae
+from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
+
+CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
+JIT_OR_NOT = pytest.mark.parametrize("transform", [lambda f: f, jax.jit], ids=["eager", "jit"])
+
+
+@pytest.fixture(scope="module")
+def setup():
+    networks = vae.make_networks(CONFIG)
+    return networks, vae.init(networks, jax.random.key(0))
+
+
+def test_kl_and_likelihoods_by_hand():
+    # KL(N(1, e^0) || N(0, 1)) = 0.5 (1 + 1 - 1 - 0) = 0.5; with log_var = log 2: 0.5 (2 - 1 - log 2).
+    got = vae.gaussian_kl(jnp.array([[1.0, 0.0]]), jnp.array([[0.0, np.log(2.0)]]))
+    np.testing.assert_allclose(got, [0.5 + 0.5 * (1 - np.log(2))], rtol=1e-6)
+    logits, pixels = jnp.zeros((1, 1, 1, 2)), jnp.array([[[[0, 255]]]], jnp.uint8)
+    np.testing.assert_allclose(
+        vae.reconstruction_nll(logits, pixels, "bernoulli", 0.1), [2 * np.log(2)], rtol=1e-6
+    )
+    gaussian = 2 * (0.5 * (0.5 / 0.1) ** 2 + np.log(0.1) + 0.5 * np.log(2 * np.pi))
+    np.testing.assert_allclose(vae.reconstruction_nll(logits, pixels, "gaussian", 0.1), [gaussian], rtol=1e-5)
+
+
+@JIT_OR_NOT
+def test_loss_matches_hand_computation(setup, transform):
+    networks, state = setup
+    pixels, _ = clock_hand_images(jax.random.key(1), 4, 16)
+    key = jax.random.key(2)
+    loss, (nll, kl) = transform(vae.make_losses(networks, CONFIG))(state.params, pixels, key)
+    logits, mean, log_var = networks.vae.apply(state.params, pixels, key)
+    x = np.asarray(pixels, np.float64) / 255
+    p = np.asarray(jax.nn.sigmoid(logits), np.float64)
+    expected_nll = -np.sum(x * np.log(p) + (1 - x) * np.log(1 - p), axis=(1, 2, 3))
+    expected_kl = 0.5 * np.sum(mean**2 + np.exp(log_var) - 1 - log_var, axis=1)
+    np.testing.assert_allclose(loss, np.mean(expected_nll + 0.5 * expected_kl), rtol=1e-4)
+    np.testing.assert_allclose(nll, expected_nll.mean(), rtol=1e-4)
+    np.testing.assert_allclose(kl, expected_kl.mean(), rtol=1e-4)
+
+
+def test_pretraining_lowers_the_loss_and_encoding_is_frozen():
+    config = dataclasses.replace(
+        CONFIG, vae=dataclasses.replace(CONFIG.vae, learning_rate=3e-3, batch_size=32)
+    )
+    networks = vae.make_networks(config)  # the optimizer, and so its learning rate, lives here
+    state = vae.init(networks, jax.random.key(0))
+    images, _ = clock_hand_images(jax.random.key(3), 256, 16)
+    trained, history = vae.pretrain(networks, config, state, images, jax.random.key(4), 150)
+    assert history["vae/loss"][-20:].mean() < history["vae/loss"][:5].mean()
+
+    def squared_error(params):
+        # The Bernoulli NLL has a large floor (the pixels' own entropy), so judge the reconstruction.
+        logits = networks.vae.apply(params, images, jax.random.key(5))[0]
+        return float(jnp.mean(jnp.square(jax.nn.sigmoid(logits) - images / 255.0)))
+
+    assert squared_error(trained.params) < 0.5 * squared_error(state.params)
+    assert not history["vae/nonfinite"].any()
+    first = vae.encode(networks, trained.params, images[:4])
+    np.testing.assert_array_equal(first, vae.encode(networks, trained.params, images[:4]))
+    obs = {"pixels": images[:4], "claw_qpos": jnp.zeros((4, 9)), "last_action": jnp.zeros((4, 9))}
+    latent_obs = vae.encode_observation(networks, trained.params, obs)
+    assert set(latent_obs) == set(latent_obs_spec(4).keys) and latent_obs["latent"].shape == (4, 4)
+
+
+def test_linear_probe_r2():
+    x = jax.random.normal(jax.random.key(0), (200, 3))
+    y = np.stack([np.asarray(x @ jnp.array([1.0, -2.0, 0.5])) + 3.0, np.asarray(x[:, 0] ** 2)], axis=1)
+    r2 = vae.linear_probe_r2(x[:150], y[:150], x[150:], y[150:], ridge=1e-8)
+    np.testing.assert_allclose(r2[0], 1.0, atol=1e-6)  # affine target: perfect
+    assert r2[1] < 0.2  # x^2 is not linear in x
+
+
+def test_bad_image_shape_is_a_clear_error(setup):
+    networks, state = setup
+    with pytest.raises(ValueError, match="config expects"):
+        vae.make_update(networks, CONFIG)(state, jnp.zeros((2, 32, 32, 3), jnp.uint8), jax.random.key(0))
