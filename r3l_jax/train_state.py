@@ -11,16 +11,19 @@ are `None`, which is an empty pytree. The iteration adds the environment state b
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 from flax import struct
 
 from r3l_jax import counters, rnd, sac, vae, vice
 from r3l_jax.config import Config
+from r3l_jax.gradients import any_nonfinite
 from r3l_jax.replay import Replay, ReplayState
-from r3l_jax.running_stats import RunningScale, init_running_scale
+from r3l_jax.running_stats import RunningScale, init_running_scale, normalize
 
 
 @struct.dataclass
@@ -29,7 +32,7 @@ class PolicyState:
     rnd: rnd.RNDState | None
     vice: vice.VICEState | None
     replay: ReplayState
-    vice_reward_scale: RunningScale
+    extrinsic_reward_scale: RunningScale
     rnd_reward_scale: RunningScale
 
 
@@ -53,6 +56,18 @@ class PolicyLearners:
 
 R3L_FORWARD = PolicyLearners(vice=True, rnd=True)
 R3L_PERTURB = PolicyLearners(vice=False, rnd=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardWeights:
+    """r = extrinsic * r_ext / s_ext + rnd * r_RND (Algorithm 1, with c_VICE and c_RND).
+
+    r_ext is the VICE logit when the policy has a classifier, else the true reward stored in the
+    replay under 'reward' (the oracle methods). R3L: forward (1, 1), perturbation (0, 1).
+    """
+
+    extrinsic: float
+    rnd: float
 
 
 class Networks(NamedTuple):
@@ -108,7 +123,7 @@ def make_policy_state(
         rnd=rnd.init(networks.rnd, config, key_rnd) if learners.rnd else None,
         vice=vice.init(networks.vice, config, key_vice) if learners.vice else None,
         replay=replay.init(),
-        vice_reward_scale=init_running_scale(),
+        extrinsic_reward_scale=init_running_scale(),
         rnd_reward_scale=init_running_scale(),
     )
 
@@ -138,6 +153,55 @@ def make_train_state(
         grad_steps=counters.zero(),
         key=key_rest,
     )
+
+
+def make_policy_update(
+    networks: Networks, config: Config, replay: Replay, weights: RewardWeights
+) -> Callable[..., tuple[PolicyState, dict]]:
+    """`update(policy_state, key, vae_params=None) -> (policy_state, metrics)`: Algorithm 1's
+    per-env-step update of one policy.
+
+    Samples a batch from the policy's own replay; computes the reward on the batch's current
+    observations s_t with the current classifier (as the authors' code does, rather than storing
+    it); takes one RND predictor step on the same batch; updates both running scales; takes one
+    SAC step. The VICE classifier is trained separately (`vice.make_update`, n_VICE per epoch).
+    With `vae_params`, the replay holds images and SAC sees their frozen latents
+    (`config.SACConfig.obs = latent_obs_spec(...)`); VICE and RND still see the images.
+    """
+    updates = make_updates(networks, config)
+    vice_reward = None if networks.vice is None else vice.make_reward(networks.vice, config)
+    scale_args = {"coefficient": config.reward_scale_coefficient, "floor": config.reward_scale_floor}
+
+    def update(policy: PolicyState, key: jax.Array, vae_params: Any = None) -> tuple[PolicyState, dict]:
+        key_sample, key_sac = jax.random.split(key)
+        batch = replay.sample(policy.replay, key_sample, config.sac.batch_size)
+        reward, metrics = jnp.zeros(config.sac.batch_size), {}
+        extrinsic_scale, rnd_scale = policy.extrinsic_reward_scale, policy.rnd_reward_scale
+        rnd_state = policy.rnd
+        if weights.extrinsic:
+            raw = batch["reward"] if policy.vice is None else vice_reward(policy.vice.params, batch["obs"])
+            extrinsic, extrinsic_scale = normalize(extrinsic_scale, raw, **scale_args)
+            reward, metrics["reward/extrinsic"] = reward + weights.extrinsic * extrinsic, jnp.mean(extrinsic)
+        if policy.rnd is not None:
+            rnd_state, error, rnd_metrics = updates.rnd(policy.rnd, batch["obs"])
+            intrinsic, rnd_scale = rnd.intrinsic_reward(rnd_scale, error, config)
+            reward, metrics["reward/rnd"] = reward + weights.rnd * intrinsic, jnp.mean(intrinsic)
+            metrics.update(rnd_metrics)
+        if vae_params is not None:
+            latent = {
+                k: vae.encode_observation(networks.vae, vae_params, batch[k]) for k in ("obs", "next_obs")
+            }
+            batch = {**batch, **latent}
+        sac_state, sac_metrics = updates.sac(policy.sac, batch, reward, key_sac)
+        metrics.update(
+            sac_metrics, **{"reward/total": jnp.mean(reward), "replay/nonfinite": any_nonfinite(batch)}
+        )
+        new_policy = policy.replace(
+            sac=sac_state, rnd=rnd_state, extrinsic_reward_scale=extrinsic_scale, rnd_reward_scale=rnd_scale
+        )
+        return new_policy, metrics
+
+    return update
 
 
 def save(directory: str, state: TrainState) -> None:

@@ -1,14 +1,16 @@
 """The train state: R3L's learners by default, methods as data, vmap over seeds, overflow-safe
 counters, and save/restore giving identical actions."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from r3l_jax import counters, sac
+from r3l_jax import counters, sac, vae
 from r3l_jax import train_state as ts
-from r3l_jax.config import Config, pixel_obs_spec, tiny
+from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
 from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
@@ -80,3 +82,33 @@ def test_save_restore_gives_identical_actions(built, tmp_path):
         )
     assert counters.to_int(restored.env_steps) == 7
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), state, restored))
+
+
+def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
+    """R3L's forward update: VICE logit + RND bonus as reward, SAC on the frozen VAE's latents."""
+    config = dataclasses.replace(
+        CONFIG, sac=dataclasses.replace(CONFIG.sac, obs=latent_obs_spec(CONFIG.vae.latent_dim))
+    )
+    networks = ts.make_networks(config, with_vae=True)
+    one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
+    replay = make_replay(one_step, {"action": jnp.zeros(9)}, capacity=10, segment_length=5, num_envs=2)
+    vae_state = vae.init(networks.vae, jax.random.key(1))
+    state = ts.make_train_state(networks, config, replay, jax.random.key(0), vae_state=vae_state)
+    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    forward = state.forward.replace(
+        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))})
+    )
+    update = jax.jit(
+        ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
+    )
+    new_forward, metrics = update(forward, jax.random.key(3), state.vae.params)
+    for name in ("reward/extrinsic", "reward/rnd", "rnd/loss", "sac/critic_loss", "replay/nonfinite"):
+        assert name in metrics and bool(jnp.isfinite(metrics[name]))
+    assert new_forward.rnd_reward_scale.scale != forward.rnd_reward_scale.scale
+    assert new_forward.extrinsic_reward_scale.scale != forward.extrinsic_reward_scale.scale
+    assert not jax.tree.all(
+        jax.tree.map(jnp.array_equal, forward.sac.actor_params, new_forward.sac.actor_params)
+    )
+    np.testing.assert_array_equal(new_forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
+                                  forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"])  # fmt: skip
