@@ -86,12 +86,11 @@ class Replay:
         def zeros(spec, steps):
             return jax.tree.map(lambda s: jnp.zeros(lead + (steps, self.num_envs) + s.shape, s.dtype), spec)
 
-        counter = jnp.zeros(batch_shape, jnp.int32)
         return ReplayState(
             zeros(self.observation_spec, self.segment_length + 1),
             zeros(self.transition_spec, self.segment_length),
-            counter,
-            counter,
+            jnp.zeros(batch_shape, jnp.int32),
+            jnp.zeros(batch_shape, jnp.int32),
         )
 
     def _check(self, name: str, spec: dict, data: dict, steps: int) -> None:

@@ -80,7 +80,8 @@ def init(networks: SACNetworks, config: Config, key: jax.Array) -> SACState:
     return SACState(
         actor_params=actor_params,
         critic_params=critic_params,
-        target_critic_params=critic_params,
+        # A copy, not an alias: a donated state must not hold one buffer twice.
+        target_critic_params=jax.tree.map(jnp.copy, critic_params),
         log_alpha=log_alpha,
         actor_opt_state=networks.optimizer.init(actor_params),
         critic_opt_state=networks.optimizer.init(critic_params),

@@ -1,0 +1,239 @@
+"""Gradient steps per second of each learner at the paper's default sizes, for one seed and for
+ten seeds under `jax.vmap`, and N updates inside one `lax.scan` against N repeated jitted calls
+(XLA:CPU runs convolutions inside a loop body much slower; see the project's pitfalls notes).
+
+    python -m benchmarks.update_throughput --out update_throughput.json
+    python -m benchmarks.update_throughput --quick --out quick.json   # a 2-core CPU in minutes
+
+Cases: SAC on pixels (conv encoder trained end to end), on the VAE's latents, on a state vector;
+one VICE, RND and VAE step; and the task policy's whole per-step update of R3L (replay sample, VICE
+reward, RND step, running scales, SAC step), with and without the frozen VAE. All numbers of one run
+come from one machine, side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from r3l_jax import rnd, sac, vae, vice
+from r3l_jax import train_state as ts
+from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.networks import example_observation
+from r3l_jax.replay import make_replay
+
+STATE_DIM = 32
+ROW = "{:28s} {:>10s} {:>10s} {:>9s} {:>9s} {:>10s}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    name: str
+    init: Callable[[jax.Array], tuple[Any, Any]]  # key -> (state, data)
+    step: Callable[[Any, Any, jax.Array], Any]  # (state, data, key) -> state
+
+
+def random_observation(spec, key, batch):
+    obs = example_observation(spec, (batch,))
+    for name in obs:
+        key, sub = jax.random.split(key)
+        if obs[name].dtype == jnp.uint8:
+            obs[name] = jax.random.randint(sub, obs[name].shape, 0, 256).astype(jnp.uint8)
+        else:
+            obs[name] = jax.random.normal(sub, obs[name].shape)
+    return obs
+
+
+def sac_case(name: str, config: Config) -> Case:
+    networks = sac.make_networks(config)
+    update = sac.make_update(networks, config)
+    batch_size = config.sac.batch_size
+
+    def init(key):
+        k_state, k_obs, k_next, k_action = jax.random.split(key, 4)
+        batch = {
+            "obs": random_observation(config.sac_obs, k_obs, batch_size),
+            "next_obs": random_observation(config.sac_obs, k_next, batch_size),
+            "action": jax.random.uniform(k_action, (batch_size, config.action_dim), minval=-1, maxval=1),
+        }
+        return sac.init(networks, config, k_state), batch
+
+    return Case(name, init, lambda state, batch, key: update(state, batch, jnp.zeros(batch_size), key)[0])
+
+
+def vice_case(config: Config) -> Case:
+    networks = vice.make_networks(config)
+    update = vice.make_update(networks, config)
+    n = config.vice.batch_size
+
+    def init(key):
+        k_state, k_goal, k_negative = jax.random.split(key, 3)
+        images = [random_observation(config.obs, k, n)["pixels"] for k in (k_goal, k_negative)]
+        return vice.init(networks, config, k_state), images
+
+    return Case("vice", init, lambda state, images, key: update(state, *images, key)[0])
+
+
+def rnd_case(config: Config) -> Case:
+    networks = rnd.make_networks(config)
+    update = rnd.make_update(networks, config)
+
+    def init(key):
+        k_state, k_obs = jax.random.split(key)
+        return rnd.init(networks, config, k_state), random_observation(
+            config.rnd_obs, k_obs, config.rnd.batch_size
+        )
+
+    return Case("rnd", init, lambda state, obs, key: update(state, obs)[0])
+
+
+def vae_case(config: Config) -> Case:
+    networks = vae.make_networks(config)
+    update = vae.make_update(networks, config)
+
+    def init(key):
+        k_state, k_obs = jax.random.split(key)
+        return vae.init(networks, k_state), random_observation(config.obs, k_obs, config.vae.batch_size)[
+            "pixels"
+        ]
+
+    return Case("vae", init, lambda state, pixels, key: update(state, pixels, key)[0])
+
+
+def policy_update_case(name: str, config: Config, with_vae: bool) -> Case:
+    """R3L's forward policy: sample, VICE reward, RND step, scales, SAC step (Algorithm 1, k = 0)."""
+    networks = ts.make_networks(config, with_vae=with_vae)
+    one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
+    segment_length, segments = 50, 20
+    replay = make_replay(one_step, {"action": jnp.zeros(config.action_dim)},
+                         capacity=segment_length * segments, segment_length=segment_length)  # fmt: skip
+    update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
+
+    def init(key):
+        k_state, k_vae, k_obs = jax.random.split(key, 3)
+        vae_state = vae.init(networks.vae, k_vae) if with_vae else None
+        state = ts.make_train_state(networks, config, replay, k_state, perturb=None, vae_state=vae_state)
+        buffer = state.forward.replay
+        for k in jax.random.split(k_obs, segments):
+            obs = jax.tree.map(lambda x: x[:, None], random_observation(config.obs, k, segment_length + 1))
+            buffer = replay.add(buffer, obs, {"action": jnp.zeros((segment_length, 1, config.action_dim))})
+        return state.forward.replace(replay=buffer), None if vae_state is None else vae_state.params
+
+    return Case(name, init, lambda policy, vae_params, key: update(policy, key, vae_params)[0])
+
+
+def make_cases(config: Config) -> list[Case]:
+    latent = dataclasses.replace(
+        config, sac=dataclasses.replace(config.sac, obs=latent_obs_spec(config.vae.latent_dim))
+    )
+    state_only = dataclasses.replace(config, obs=state_obs_spec(STATE_DIM))
+    return [
+        sac_case("sac_pixels", config),
+        sac_case("sac_latent", latent),
+        sac_case("sac_state", state_only),
+        vice_case(config),
+        rnd_case(config),
+        vae_case(config),
+        policy_update_case("r3l_forward_update", latent, with_vae=True),
+        policy_update_case("r3l_no_vae_forward_update", config, with_vae=False),
+    ]
+
+
+def chained(step):
+    """(state, key), data -> (state, key): one update with a fresh key split from the carried one."""
+
+    def advance(carry, data):
+        state, key = carry
+        key, sub = jax.random.split(key)
+        return step(state, data, sub), key
+
+    return advance
+
+
+def time_loop(fn, carry, data, calls: int) -> tuple[float, float, Any]:
+    """(compile + first call seconds, seconds per call, carry): blocks on results."""
+    start = time.perf_counter()
+    carry = jax.block_until_ready(fn(carry, data))
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(calls):
+        carry = fn(carry, data)
+    jax.block_until_ready(carry)
+    return first, (time.perf_counter() - start) / calls, carry
+
+
+def measure(case: Case, *, seeds: int, calls: int, scan_length: int) -> dict:
+    """Time one seed, `seeds` vmapped seeds, and a scan of `scan_length` updates (states donated)."""
+    advance = chained(case.step)
+    key_one, key_many, key_scan = jax.random.split(jax.random.key(0), 3)
+
+    state, data = case.init(key_one)
+    first, per_call, _ = time_loop(jax.jit(advance, donate_argnums=0), (state, key_one), data, calls)
+    result = {"compile_s": first, "one_seed_steps_per_s": 1.0 / per_call}
+
+    keys = jax.random.split(key_many, seeds)
+    states, data = jax.vmap(case.init)(keys)
+    many = jax.jit(jax.vmap(advance), donate_argnums=0)
+    first, per_call, _ = time_loop(many, (states, keys), data, max(1, calls // 2))
+    result.update({f"{seeds}_seeds_compile_s": first, f"{seeds}_seeds_seed_steps_per_s": seeds / per_call})
+
+    def scanned(carry, data):
+        return jax.lax.scan(lambda c, _: (advance(c, data), None), carry, length=scan_length)[0]
+
+    state, data = case.init(key_scan)
+    first, per_call, _ = time_loop(jax.jit(scanned, donate_argnums=0), (state, key_scan), data, 1)
+    result.update(
+        {"scan_length": scan_length, "scan_compile_s": first, "scan_steps_per_s": scan_length / per_call}
+    )
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, help="JSON file for the results")
+    parser.add_argument("--quick", action="store_true", help="few calls and a short scan (a 2-core CPU)")
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--cases", nargs="*", help="subset of case names (default: all)")
+    args = parser.parse_args()
+    calls, scan_length = (4, 5) if args.quick else (50, 20)
+    config = Config(obs=pixel_obs_spec(32))
+    cases = [c for c in make_cases(config) if not args.cases or c.name in args.cases]
+    device = jax.devices()[0]
+    print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
+    print(f"{calls} timed calls per case, scan of {scan_length} updates; steps/s (10 seeds: seed-steps/s)")
+    columns = ("case", "1 seed", f"{args.seeds} seeds", "x 1 seed", f"scan {scan_length}", "compile s")
+    print(ROW.format(*columns))
+    results = {}
+    for case in cases:
+        r = results[case.name] = measure(case, seeds=args.seeds, calls=calls, scan_length=scan_length)
+        one, many = r["one_seed_steps_per_s"], r[f"{args.seeds}_seeds_seed_steps_per_s"]
+        cells = (
+            f"{one:.1f}",
+            f"{many:.1f}",
+            f"{many / one:.2f}",
+            f"{r['scan_steps_per_s']:.1f}",
+            f"{r['compile_s']:.1f}",
+        )
+        print(ROW.format(case.name, *cells), flush=True)
+    summary = {
+        "device": device.device_kind,
+        "platform": device.platform,
+        "jax": jax.__version__,
+        "quick": args.quick,
+        "calls": calls,
+        "seeds": args.seeds,
+        "cases": results,
+    }
+    with open(args.out, "w") as f:
+        json.dump(summary, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
