@@ -112,8 +112,12 @@ def policy_update_case(name: str, config: Config, with_vae: bool) -> Case:
     networks = ts.make_networks(config, with_vae=with_vae)
     one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
     segment_length, segments = 50, 20
-    replay = make_replay(one_step, {"action": jnp.zeros(config.action_dim)},
-                         capacity=segment_length * segments, segment_length=segment_length)  # fmt: skip
+    replay = make_replay(
+        one_step,
+        {"action": jnp.zeros(config.action_dim)},
+        capacity=segment_length * segments,
+        segment_length=segment_length,
+    )
     update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
 
     def init(key):

@@ -43,8 +43,14 @@ def point_mass_config(hidden: tuple[int, ...] = (64, 64), batch_size: int = 128)
     return dataclasses.replace(base, sac=dataclasses.replace(base.sac, hidden=hidden, batch_size=batch_size))
 
 
-def make_train(config: Config, *, num_envs: int = 16, horizon: int = 20, updates_per_episode: int = 20,
-               capacity: int = 32_000):  # fmt: skip
+def make_train(
+    config: Config,
+    *,
+    num_envs: int = 16,
+    horizon: int = 20,
+    updates_per_episode: int = 20,
+    capacity: int = 32_000,
+):
     """`train(key, iterations) -> final distance per iteration` (deterministic policy, fresh episodes).
 
     Each iteration: one episode of `num_envs` envs with the stochastic policy (uniform actions in
@@ -54,9 +60,12 @@ def make_train(config: Config, *, num_envs: int = 16, horizon: int = 20, updates
     networks = sac.make_networks(config)
     update = sac.make_update(networks, config)
     replay = make_replay(
-        observe(jnp.zeros(4)), {"action": jnp.zeros(2), "reward": jnp.zeros(())},
-        capacity=capacity, segment_length=horizon, num_envs=num_envs,
-    )  # fmt: skip
+        observe(jnp.zeros(4)),
+        {"action": jnp.zeros(2), "reward": jnp.zeros(())},
+        capacity=capacity,
+        segment_length=horizon,
+        num_envs=num_envs,
+    )
 
     def rollout(sac_state, key, explore):
         key_reset, key_act = jax.random.split(key)
@@ -90,8 +99,10 @@ def make_train(config: Config, *, num_envs: int = 16, horizon: int = 20, updates
             gradient_step, sac_state, jax.random.split(key_update, updates_per_episode)
         )
         _, _, final_distance = rollout(sac_state, key_eval, explore=None)
-        return (sac_state, buffer), {"eval/final_distance": jnp.mean(final_distance),
-                                     **jax.tree.map(jnp.mean, metrics)}  # fmt: skip
+        return (sac_state, buffer), {
+            "eval/final_distance": jnp.mean(final_distance),
+            **jax.tree.map(jnp.mean, metrics),
+        }
 
     def train(key: jax.Array, iterations: int) -> dict:
         key_init, key_run = jax.random.split(key)

@@ -168,13 +168,27 @@ def make_update(networks: SACNetworks, config: Config) -> Callable[..., tuple[SA
         key_critic, key_actor = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
         critic_params, critic_opt_state, critic_loss, (features, q_mean, target_mean) = gradient_step(
-            losses.critic, optimizer, state.critic_params, state.critic_opt_state,
-            state.target_critic_params, state.actor_params, alpha, batch, reward, key_critic,
-        )  # fmt: skip
+            losses.critic,
+            optimizer,
+            state.critic_params,
+            state.critic_opt_state,
+            state.target_critic_params,
+            state.actor_params,
+            alpha,
+            batch,
+            reward,
+            key_critic,
+        )
         actor_params, actor_opt_state, actor_loss, log_prob = gradient_step(
-            losses.actor, optimizer, state.actor_params, state.actor_opt_state,
-            critic_params, alpha, features, key_actor,
-        )  # fmt: skip
+            losses.actor,
+            optimizer,
+            state.actor_params,
+            state.actor_opt_state,
+            critic_params,
+            alpha,
+            features,
+            key_actor,
+        )
         log_alpha, alpha_opt_state, alpha_loss, _ = gradient_step(
             losses.alpha, optimizer, state.log_alpha, state.alpha_opt_state, log_prob
         )

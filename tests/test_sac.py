@@ -109,9 +109,17 @@ def test_update_moves_each_parameter_set_and_flags_nonfinite(setup):
 def test_critic_loss_does_not_reach_actor(setup):
     networks, state = setup
     losses = sac.make_losses(networks, CONFIG)
-    grads = jax.grad(lambda a: losses.critic(
-        state.critic_params, state.target_critic_params, a, 1.0, batch_of(jax.random.key(7)), jnp.zeros(8),
-        jax.random.key(8))[0])(state.actor_params)  # fmt: skip
+    grads = jax.grad(
+        lambda a: losses.critic(
+            state.critic_params,
+            state.target_critic_params,
+            a,
+            1.0,
+            batch_of(jax.random.key(7)),
+            jnp.zeros(8),
+            jax.random.key(8),
+        )[0]
+    )(state.actor_params)
     # The target depends on the actor only through stop_gradient.
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
 

@@ -110,5 +110,7 @@ def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
     assert not jax.tree.all(
         jax.tree.map(jnp.array_equal, forward.sac.actor_params, new_forward.sac.actor_params)
     )
-    np.testing.assert_array_equal(new_forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
-                                  forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"])  # fmt: skip
+    np.testing.assert_array_equal(
+        new_forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
+        forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
+    )

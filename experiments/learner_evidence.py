@@ -1,0 +1,232 @@
+"""Evidence that each learner does its job, at the paper's network sizes, written as one JSON.
+
+    python -m experiments.learner_evidence --out evidence.json            # task images if envs.goals exists
+    python -m experiments.learner_evidence --images synthetic --out e.json  # clock-hand stand-ins
+
+* SAC: the point mass reaches its target (threshold 0.15), and a fixed key reproduces the curve.
+* VICE: held-out AUC of goal examples against random-state images, per task (target >= 0.95).
+* RND: after training on one set of images, the error on it falls and stays higher on unseen ones.
+* VAE: reconstruction loss falls, and a linear probe from the frozen latent mean reaches held-out
+  R^2 >= 0.8 on the object's pose: (cos, sin) of the valve angle; (x, y, cos, sin) of the free object.
+
+Task images come from `envs.goals`: `make_goal_examples(task, key, n)` and
+`make_random_state_images(task, key, n)`, each returning uint8 images [n, H, W, 3], or
+(images, labels) with labels a dict holding 'angle' (and 'x', 'y' for the free object) for the probe.
+With `--images synthetic`, a clock hand stands in: its angle for the valve, and angle plus hub
+position for the free object; goal examples are those within 0.15 rad of angle 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import point_mass
+from experiments.synthetic_images import clock_hand_images
+from r3l_jax import rnd, vae, vice
+from r3l_jax.config import Config, pixel_obs_spec
+
+GOAL_ANGLE_TOLERANCE = 0.15
+PROBE_TASKS = {"valve": ("angle",), "free_object": ("x", "y", "angle")}
+
+
+def split_images(result) -> tuple[jax.Array, dict]:
+    images, labels = result if isinstance(result, tuple) else (result, {})
+    images = jnp.asarray(images)
+    if images.dtype != jnp.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"expected uint8 images [n, H, W, 3], got {images.dtype} {images.shape}")
+    return images, labels
+
+
+def synthetic_source(size: int):
+    """(goal_examples, random_state_images) of the clock-hand stand-ins, same call shape as envs.goals."""
+
+    def goals(task, key, n):
+        return clock_hand_images(
+            key,
+            n,
+            size,
+            angle_range=(-GOAL_ANGLE_TOLERANCE, GOAL_ANGLE_TOLERANCE),
+            free=task == "free_object",
+        )
+
+    def random_states(task, key, n):
+        return clock_hand_images(key, n, size, free=task == "free_object")
+
+    return goals, random_states
+
+
+def task_source():
+    from envs import goals  # noqa: PLC0415  (only when the renderer's module exists)
+
+    return goals.make_goal_examples, goals.make_random_state_images
+
+
+def probe_targets(labels: dict, names: tuple[str, ...]) -> np.ndarray:
+    columns = []
+    for name in names:
+        if name not in labels:
+            raise ValueError(f"the linear probe needs label {name!r}; the image source gave {sorted(labels)}")
+        value = np.asarray(labels[name])
+        columns += [np.cos(value), np.sin(value)] if name == "angle" else [value]
+    return np.stack(columns, axis=1)
+
+
+def minibatches(key: jax.Array, n: int, batch: int, steps: int):
+    for k in jax.random.split(key, steps):
+        yield jax.random.randint(k, (batch,), 0, n)
+
+
+def sac_evidence(iterations: int) -> dict:
+    train = point_mass.make_train(point_mass.point_mass_config())
+    start = time.perf_counter()
+    curve = np.asarray(train(jax.random.key(0), iterations)["eval/final_distance"])
+    seconds = time.perf_counter() - start
+    again = np.asarray(train(jax.random.key(0), iterations)["eval/final_distance"])
+    return {
+        "iterations": iterations,
+        "updates": iterations * 20,
+        "final_distance_first_5": float(curve[:5].mean()),
+        "final_distance_last_5": float(curve[-5:].mean()),
+        "threshold": 0.15,
+        "passed": bool(curve[-5:].mean() < 0.15),
+        "reproduced_bitwise": bool(np.array_equal(curve, again)),
+        "seconds_with_compile": seconds,
+    }
+
+
+def vice_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int) -> dict:
+    goals, random_states = source
+    keys = jax.random.split(key, 8)
+    goal, _ = split_images(goals(task, keys[0], n))
+    negative, _ = split_images(random_states(task, keys[1], n))
+    held_goal, _ = split_images(goals(task, keys[2], n))
+    held_random, _ = split_images(random_states(task, keys[3], n))
+    networks = vice.make_networks(config)
+    state = vice.init(networks, config, keys[4])
+    update = jax.jit(vice.make_update(networks, config))
+    batch = config.vice.batch_size
+    losses = []
+    batches = zip(minibatches(keys[5], n, batch, steps), minibatches(keys[6], n, batch, steps), strict=True)
+    for (i, j), key_step in zip(batches, jax.random.split(keys[7], steps), strict=True):
+        state, metrics = update(state, goal[i], negative[j], key_step)
+        losses.append(float(metrics["vice/loss"]))
+    score = jax.jit(networks.classifier.apply)
+    auc = float(vice.roc_auc(score(state.params, held_goal), score(state.params, held_random)))
+    return {
+        "steps": steps,
+        "loss_first_10": np.mean(losses[:10]),
+        "loss_last_10": np.mean(losses[-10:]),
+        "held_out_auc": auc,
+        "passed": auc >= 0.95,
+    }
+
+
+def rnd_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int) -> dict:
+    """Seen: goal examples (a narrow set of states); unseen: random-state images."""
+    goals, random_states = source
+    keys = jax.random.split(key, 4)
+
+    def as_obs(images):
+        return {
+            "pixels": images,
+            "claw_qpos": jnp.zeros((len(images), 9)),
+            "last_action": jnp.zeros((len(images), 9)),
+        }
+
+    seen = as_obs(split_images(goals(task, keys[0], n))[0])
+    unseen = as_obs(split_images(random_states(task, keys[1], n))[0])
+    networks = rnd.make_networks(config)
+    state = rnd.init(networks, config, keys[2])
+    error = jax.jit(rnd.make_error(networks))
+    before = float(jnp.mean(error(state.predictor_params, state.target_params, seen)))
+    update = jax.jit(rnd.make_update(networks, config))
+    for index in minibatches(keys[3], n, config.rnd.batch_size, steps):
+        state, _, _ = update(state, {k: v[index] for k, v in seen.items()})
+    after_seen = float(jnp.mean(error(state.predictor_params, state.target_params, seen)))
+    after_unseen = float(jnp.mean(error(state.predictor_params, state.target_params, unseen)))
+    return {
+        "steps": steps,
+        "seen_error_before": before,
+        "seen_error_after": after_seen,
+        "unseen_error_after": after_unseen,
+        "passed": after_seen < before and after_unseen > after_seen,
+    }
+
+
+def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int) -> dict:
+    _, random_states = source
+    keys = jax.random.split(key, 3)
+    train_images, train_labels = split_images(random_states(task, keys[0], n))
+    test_images, test_labels = split_images(random_states(task, keys[1], n // 4))
+    networks = vae.make_networks(config)
+    state, history = vae.pretrain(networks, config, vae.init(networks, keys[2]), train_images, keys[2], steps)
+    encode = jax.jit(lambda p, x: vae.encode(networks, p, x))
+
+    def latents(images):
+        return np.concatenate(
+            [np.asarray(encode(state.params, images[i : i + 256])) for i in range(0, len(images), 256)]
+        )
+
+    names = PROBE_TASKS[task]
+    r2 = vae.linear_probe_r2(
+        latents(train_images),
+        probe_targets(train_labels, names),
+        latents(test_images),
+        probe_targets(test_labels, names),
+    )
+    loss = history["vae/loss"]
+    return {
+        "steps": steps,
+        "loss_first_10": float(loss[:10].mean()),
+        "loss_last_10": float(loss[-10:].mean()),
+        "probe_targets": [f"{'cos/sin ' if t == 'angle' else ''}{t}" for t in names],
+        "held_out_r2": [float(x) for x in r2],
+        "passed": bool(np.all(r2 >= 0.8)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--images", choices=["auto", "tasks", "synthetic"], default="auto")
+    parser.add_argument("--tasks", nargs="*", default=["valve", "free_object", "beads"])
+    parser.add_argument("--only", nargs="*", default=["sac", "vice", "rnd", "vae"])
+    parser.add_argument("--vice-steps", type=int, default=500)
+    parser.add_argument("--rnd-steps", type=int, default=300)
+    parser.add_argument("--vae-steps", type=int, default=3000)
+    parser.add_argument("--vae-batch", type=int, default=256)
+    parser.add_argument("--images-per-set", type=int, default=2000)
+    parser.add_argument("--sac-iterations", type=int, default=100)
+    args = parser.parse_args()
+    use_tasks = args.images == "tasks" or (args.images == "auto" and importlib.util.find_spec("envs.goals"))
+    config = Config(obs=pixel_obs_spec(32))
+    config = dataclasses.replace(config, vae=dataclasses.replace(config.vae, batch_size=args.vae_batch))
+    source = task_source() if use_tasks else synthetic_source(32)
+    results = {"device": jax.devices()[0].device_kind, "images": "tasks" if use_tasks else "synthetic"}
+    key = jax.random.key(0)
+    n = args.images_per_set
+    if "sac" in args.only:
+        results["sac_point_mass"] = sac_evidence(args.sac_iterations)
+    for task in args.tasks:
+        key, k_vice, k_rnd, k_vae = jax.random.split(key, 4)
+        if "vice" in args.only:
+            results[f"vice/{task}"] = vice_evidence(config, source, task, k_vice, args.vice_steps, n)
+        if "rnd" in args.only:
+            results[f"rnd/{task}"] = rnd_evidence(config, source, task, k_rnd, args.rnd_steps, n)
+        if "vae" in args.only and task in PROBE_TASKS:
+            results[f"vae/{task}"] = vae_evidence(config, source, task, k_vae, args.vae_steps, n)
+        print(json.dumps({k: v for k, v in results.items() if task in k}, default=float), flush=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2, default=float)
+
+
+if __name__ == "__main__":
+    main()
