@@ -105,8 +105,12 @@ class RNDConfig:
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
     conv_filters: tuple[int, ...] = (64, 64, 32)
-    # Transposed convs of the decoder (each stride 2), then one 3-channel stride-1 conv to logits.
+    # Upsampling layers of the decoder (each x2), then one 3-channel stride-1 conv to logits.
     deconv_filters: tuple[int, ...] = (64, 64, 32)
+    # 'transpose': 3x3 stride-2 transposed convs, as the authors'. 'subpixel': a 3x3 conv to 4x the
+    # channels, then depth-to-space (Shi et al. 2016); it can represent every 3x3 stride-2
+    # transposed conv, and its gradient ran 16x faster on a 2-core XLA:CPU (3.6 s vs 0.22 s).
+    upsampling: Literal["transpose", "subpixel"] = "transpose"
     latent_dim: int = 16
     beta: float = 0.5
     learning_rate: float = 1e-4

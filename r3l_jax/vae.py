@@ -31,13 +31,35 @@ from r3l_jax.vice import sigmoid_cross_entropy
 Params = Any
 
 
+def depth_to_space(x: jax.Array, factor: int = 2) -> jax.Array:
+    """[..., H, W, f*f*C] -> [..., f*H, f*W, C]: each channel block becomes one sub-pixel."""
+    *lead, h, w, c = x.shape
+    x = x.reshape(*lead, h, w, factor, factor, c // factor**2)
+    x = jnp.moveaxis(x, -3, -4)  # [..., H, f, W, f, C]
+    return x.reshape(*lead, h * factor, w * factor, c // factor**2)
+
+
+class Upsample(nn.Module):
+    """x2 upsampling with `features` output channels (`VAEConfig.upsampling`)."""
+
+    features: int
+    mode: str
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.mode == "transpose":
+            return nn.ConvTranspose(self.features, (3, 3), strides=(2, 2), padding="SAME")(x)
+        return depth_to_space(nn.Conv(4 * self.features, (3, 3), padding="SAME")(x))
+
+
 class VAE(nn.Module):
-    """Conv encoder -> (mean, log-variance); dense + transposed convs -> per-pixel logits."""
+    """Conv encoder -> (mean, log-variance); dense + x2 upsampling layers -> per-pixel logits."""
 
     conv_filters: tuple[int, ...]
     deconv_filters: tuple[int, ...]
     latent_dim: int
     image_shape: tuple[int, int, int]
+    upsampling: str = "transpose"
 
     def setup(self):
         self.trunk = ConvTrunk(self.conv_filters)
@@ -89,7 +111,7 @@ def make_networks(config: Config) -> VAENetworks:
     shape = config.obs.image_shape
     if shape[0] % 2 ** len(vae.deconv_filters) or shape[1] % 2 ** len(vae.deconv_filters):
         raise ValueError(f"VAE needs image sides divisible by {2 ** len(vae.deconv_filters)}, got {shape}")
-    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape)
+    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling)
     return VAENetworks(net, optax.adam(vae.learning_rate))
 
 

@@ -86,3 +86,16 @@ def test_bad_image_shape_is_a_clear_error(setup):
     networks, state = setup
     with pytest.raises(ValueError, match="config expects"):
         vae.make_update(networks, CONFIG)(state, jnp.zeros((2, 32, 32, 3), jnp.uint8), jax.random.key(0))
+
+
+def test_depth_to_space_and_subpixel_decoder():
+    x = jnp.arange(2 * 3 * 8, dtype=jnp.float32).reshape(1, 2, 3, 8)  # C = 2 after a x2 shuffle
+    y = vae.depth_to_space(x)
+    assert y.shape == (1, 4, 6, 2)
+    for i, j, a, b, c in [(0, 0, 0, 0, 0), (1, 2, 1, 0, 1), (0, 1, 1, 1, 0)]:
+        assert y[0, 2 * i + a, 2 * j + b, c] == x[0, i, j, (a * 2 + b) * 2 + c]
+    config = dataclasses.replace(CONFIG, vae=dataclasses.replace(CONFIG.vae, upsampling="subpixel"))
+    networks = vae.make_networks(config)
+    state = vae.init(networks, jax.random.key(0))
+    logits, _, _ = networks.vae.apply(state.params, jnp.zeros((2, 16, 16, 3), jnp.uint8), jax.random.key(1))
+    assert logits.shape == (2, 16, 16, 3)
