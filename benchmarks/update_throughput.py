@@ -1,6 +1,6 @@
 """Gradient steps per second of each learner at the paper's default sizes, for one seed and for
-ten seeds under `jax.vmap`, and N updates inside one `lax.scan` against N repeated jitted calls
-(XLA:CPU runs convolutions inside a loop body much slower; see the project's pitfalls notes).
+ten seeds under `jax.vmap`, and N updates inside one `lax.scan` (rolled, and fully unrolled)
+against N repeated jitted calls: XLA:CPU runs convolutions inside a rolled loop body much slower.
 
     python -m benchmarks.update_throughput --out update_throughput.json
     python -m benchmarks.update_throughput --quick --out quick.json   # a 2-core CPU in minutes
@@ -30,7 +30,7 @@ from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
-ROW = "{:28s} {:>10s} {:>10s} {:>9s} {:>9s} {:>10s}"
+ROW = "{:28s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,16 +161,22 @@ def chained(step):
     return advance
 
 
+MIN_SECONDS = 2.0
+
+
 def time_loop(fn, carry, data, calls: int) -> tuple[float, float, Any]:
-    """(compile + first call seconds, seconds per call, carry): blocks on results."""
+    """(compile + first call seconds, seconds per call, carry): at least `calls` timed calls, and
+    more in rounds of `calls` until MIN_SECONDS have passed; blocks on results."""
     start = time.perf_counter()
     carry = jax.block_until_ready(fn(carry, data))
     first = time.perf_counter() - start
-    start = time.perf_counter()
-    for _ in range(calls):
-        carry = fn(carry, data)
-    jax.block_until_ready(carry)
-    return first, (time.perf_counter() - start) / calls, carry
+    done, start = 0, time.perf_counter()
+    while done == 0 or time.perf_counter() - start < MIN_SECONDS:
+        for _ in range(calls):
+            carry = fn(carry, data)
+        jax.block_until_ready(carry)
+        done += calls
+    return first, (time.perf_counter() - start) / done, carry
 
 
 def measure(case: Case, *, seeds: int, calls: int, scan_length: int) -> dict:
@@ -188,14 +194,18 @@ def measure(case: Case, *, seeds: int, calls: int, scan_length: int) -> dict:
     first, per_call, _ = time_loop(many, (states, keys), data, max(1, calls // 2))
     result.update({f"{seeds}_seeds_compile_s": first, f"{seeds}_seeds_seed_steps_per_s": seeds / per_call})
 
-    def scanned(carry, data):
-        return jax.lax.scan(lambda c, _: (advance(c, data), None), carry, length=scan_length)[0]
+    variants = (("scan", 1), ("scan_unrolled", scan_length))
+    for (label, unroll), key in zip(variants, jax.random.split(key_scan, len(variants)), strict=True):
 
-    state, data = case.init(key_scan)
-    first, per_call, _ = time_loop(jax.jit(scanned, donate_argnums=0), (state, key_scan), data, 1)
-    result.update(
-        {"scan_length": scan_length, "scan_compile_s": first, "scan_steps_per_s": scan_length / per_call}
-    )
+        def scanned(carry, data, unroll=unroll):
+            return jax.lax.scan(
+                lambda c, _: (advance(c, data), None), carry, length=scan_length, unroll=unroll
+            )[0]
+
+        state, data = case.init(key)
+        first, per_call, _ = time_loop(jax.jit(scanned, donate_argnums=0), (state, key), data, 1)
+        result.update({f"{label}_compile_s": first, f"{label}_steps_per_s": scan_length / per_call})
+    result["scan_length"] = scan_length
     return result
 
 
@@ -211,21 +221,31 @@ def main() -> None:
     cases = [c for c in make_cases(config) if not args.cases or c.name in args.cases]
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
-    print(f"{calls} timed calls per case, scan of {scan_length} updates; steps/s (10 seeds: seed-steps/s)")
-    columns = ("case", "1 seed", f"{args.seeds} seeds", "x 1 seed", f"scan {scan_length}", "compile s")
+    print(f"{calls} timed calls per case; steps/s ({args.seeds} seeds: seed-steps/s in aggregate);")
+    print(f"scan: {scan_length} updates in one lax.scan, rolled and fully unrolled")
+    columns = (
+        "case",
+        "1 seed",
+        f"{args.seeds} seeds",
+        "x 1 seed",
+        f"scan {scan_length}",
+        "unrolled",
+        "compile s",
+    )
     print(ROW.format(*columns))
     results = {}
     for case in cases:
         r = results[case.name] = measure(case, seeds=args.seeds, calls=calls, scan_length=scan_length)
         one, many = r["one_seed_steps_per_s"], r[f"{args.seeds}_seeds_seed_steps_per_s"]
-        cells = (
-            f"{one:.1f}",
-            f"{many:.1f}",
-            f"{many / one:.2f}",
-            f"{r['scan_steps_per_s']:.1f}",
-            f"{r['compile_s']:.1f}",
+        timings = (
+            one,
+            many,
+            many / one,
+            r["scan_steps_per_s"],
+            r["scan_unrolled_steps_per_s"],
+            r["compile_s"],
         )
-        print(ROW.format(case.name, *cells), flush=True)
+        print(ROW.format(case.name, *(f"{x:.2f}" if x < 10 else f"{x:.1f}" for x in timings)), flush=True)
     summary = {
         "device": device.device_kind,
         "platform": device.platform,
