@@ -203,14 +203,23 @@ def main() -> None:
     parser.add_argument("--rnd-steps", type=int, default=300)
     parser.add_argument("--vae-steps", type=int, default=3000)
     parser.add_argument("--vae-batch", type=int, default=256)
+    parser.add_argument("--vae-lr", type=float, default=1e-4)
+    parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)
     args = parser.parse_args()
     use_tasks = args.images == "tasks" or (args.images == "auto" and importlib.util.find_spec("envs.goals"))
     config = Config(obs=pixel_obs_spec(32))
-    config = dataclasses.replace(config, vae=dataclasses.replace(config.vae, batch_size=args.vae_batch))
+    vae_config = dataclasses.replace(
+        config.vae, batch_size=args.vae_batch, learning_rate=args.vae_lr, upsampling=args.vae_upsampling
+    )
+    config = dataclasses.replace(config, vae=vae_config)
     source = task_source() if use_tasks else synthetic_source(32)
-    results = {"device": jax.devices()[0].device_kind, "images": "tasks" if use_tasks else "synthetic"}
+    results = {
+        "device": jax.devices()[0].device_kind,
+        "images": "tasks" if use_tasks else "synthetic",
+        **vars(args),
+    }
     key = jax.random.key(0)
     n = args.images_per_set
     if "sac" in args.only:
