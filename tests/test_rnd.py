@@ -25,14 +25,16 @@ def observations(key, n, angle_range):
 def test_target_is_redrawn_from_normal_and_stays_frozen():
     config = dataclasses.replace(CONFIG, rnd=dataclasses.replace(CONFIG.rnd, hidden=(256,), embedding_dim=64))
     networks = rnd.make_networks(config)
-    state = rnd.init(networks, config, jax.random.key(0))
+    state = jax.jit(lambda key: rnd.init(networks, config, key))(jax.random.key(0))
     values = np.concatenate([np.ravel(x) for x in jax.tree.leaves(state.target_params)])
     assert abs(values.mean()) < 0.01 and abs(values.std() - 0.1) < 0.005
     biases = [
         x for path, x in jax.tree_util.tree_leaves_with_path(state.target_params) if "bias" in str(path)
     ]
     assert all(float(jnp.abs(b).max()) > 0 for b in biases)  # biases are redrawn too
-    new_state, _, _ = rnd.make_update(networks, config)(state, observations(jax.random.key(1), 8, (-1, 1)))
+    new_state, _, _ = jax.jit(rnd.make_update(networks, config))(
+        state, observations(jax.random.key(1), 8, (-1, 1))
+    )
     assert all(jax.tree.leaves(jax.tree.map(jnp.array_equal, state.target_params, new_state.target_params)))
     assert not all(
         jax.tree.leaves(jax.tree.map(jnp.array_equal, state.predictor_params, new_state.predictor_params))
