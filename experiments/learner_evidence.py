@@ -163,11 +163,11 @@ def rnd_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
 
 def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int) -> dict:
     _, random_states = source
-    keys = jax.random.split(key, 3)
+    keys = jax.random.split(key, 4)
     train_images, train_labels = split_images(random_states(task, keys[0], n))
     test_images, test_labels = split_images(random_states(task, keys[1], n // 4))
     networks = vae.make_networks(config)
-    state, history = vae.pretrain(networks, config, vae.init(networks, keys[2]), train_images, keys[2], steps)
+    state, history = vae.pretrain(networks, config, vae.init(networks, keys[2]), train_images, keys[3], steps)
     encode = jax.jit(lambda p, x: vae.encode(networks, p, x))
 
     def latents(images):
