@@ -204,6 +204,9 @@ def main() -> None:
     parser.add_argument("--vae-steps", type=int, default=3000)
     parser.add_argument("--vae-batch", type=int, default=256)
     parser.add_argument("--vae-lr", type=float, default=1e-4)
+    parser.add_argument(
+        "--vae-latent", type=int, default=16, help="the authors: 16 fixed valve, 32 free object"
+    )
     parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)
@@ -211,7 +214,11 @@ def main() -> None:
     use_tasks = args.images == "tasks" or (args.images == "auto" and importlib.util.find_spec("envs.goals"))
     config = Config(obs=pixel_obs_spec(32))
     vae_config = dataclasses.replace(
-        config.vae, batch_size=args.vae_batch, learning_rate=args.vae_lr, upsampling=args.vae_upsampling
+        config.vae,
+        batch_size=args.vae_batch,
+        learning_rate=args.vae_lr,
+        latent_dim=args.vae_latent,
+        upsampling=args.vae_upsampling,
     )
     config = dataclasses.replace(config, vae=vae_config)
     source = task_source() if use_tasks else synthetic_source(32)
