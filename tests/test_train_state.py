@@ -1,0 +1,116 @@
+"""The train state: R3L's learners by default, methods as data, vmap over seeds, overflow-safe
+counters, and save/restore giving identical actions."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from r3l_jax import counters, sac, vae
+from r3l_jax import train_state as ts
+from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
+from r3l_jax.networks import example_observation
+from r3l_jax.replay import make_replay
+
+CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
+
+
+@pytest.fixture(scope="module")
+def built():
+    networks = ts.make_networks(CONFIG)
+    one_step = jax.tree.map(lambda x: x[0], example_observation(CONFIG.obs))
+    replay = make_replay(one_step, {"action": jnp.zeros(9)}, capacity=40, segment_length=5, num_envs=2)
+    return networks, replay, jax.jit(lambda key: ts.make_train_state(networks, CONFIG, replay, key))
+
+
+def test_r3l_default_and_methods_as_data(built):
+    networks, replay, make = built
+    state = make(jax.random.key(0))
+    assert state.forward.vice is not None and state.forward.rnd is not None
+    assert state.perturb.vice is None and state.perturb.rnd is not None and state.vae is None
+    vice_only = ts.make_train_state(
+        networks,
+        CONFIG,
+        replay,
+        jax.random.key(0),
+        forward=ts.PolicyLearners(vice=True, rnd=False),
+        perturb=None,
+    )
+    assert vice_only.perturb is None and vice_only.forward.rnd is None
+    with pytest.raises(ValueError, match="without it"):
+        ts.make_train_state(ts.make_networks(CONFIG, with_rnd=False), CONFIG, replay, jax.random.key(0))
+
+
+def test_vmapped_over_seeds(built):
+    _, _, make = built
+    states = jax.vmap(make)(jax.random.split(jax.random.key(0), 3))
+    assert states.forward.replay.observations["pixels"].shape == (3, 4, 6, 2, 16, 16, 3)
+    kernels = jax.tree.leaves(states.forward.sac.actor_params)[-1]
+    assert not np.allclose(kernels[0], kernels[1])  # different seeds, different parameters
+
+
+def test_counter_carries_into_the_high_word():
+    counter = counters.add(counters.UInt64(jnp.uint32(0), jnp.uint32(2**32 - 3)), 5)
+    assert counters.to_int(counter) == 2**32 + 2
+    assert counters.to_int(jax.jit(counters.add)(counter, 7)) == 2**32 + 9
+
+
+def test_save_restore_gives_identical_actions(built, tmp_path):
+    networks, _, make = built
+    state = make(jax.random.key(0))
+    obs = example_observation(CONFIG.obs, (4,))
+    obs["pixels"] = jax.random.randint(jax.random.key(1), obs["pixels"].shape, 0, 256).astype(jnp.uint8)
+    # Move the parameters away from their initial values first, so restore cannot hide behind init.
+    batch = {"obs": obs, "action": jnp.zeros((4, 9)), "next_obs": obs}
+    sac_state, _ = ts.make_updates(networks, CONFIG).sac(
+        state.forward.sac, batch, jnp.ones(4), jax.random.key(2)
+    )
+    state = state.replace(
+        forward=state.forward.replace(sac=sac_state), env_steps=counters.add(state.env_steps, 7)
+    )
+    ts.save(str(tmp_path / "checkpoint"), state)
+    restored = ts.restore(str(tmp_path / "checkpoint"), make(jax.random.key(9)))
+    act = jax.jit(
+        lambda s, deterministic: sac.act(networks.sac, s, obs, jax.random.key(3), deterministic),
+        static_argnums=1,
+    )
+    for deterministic in (True, False):
+        np.testing.assert_array_equal(
+            act(state.forward.sac, deterministic), act(restored.forward.sac, deterministic)
+        )
+    assert counters.to_int(restored.env_steps) == 7
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), state, restored))
+
+
+def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
+    """R3L's forward update: VICE logit + RND bonus as reward, SAC on the frozen VAE's latents."""
+    config = dataclasses.replace(
+        CONFIG, sac=dataclasses.replace(CONFIG.sac, obs=latent_obs_spec(CONFIG.vae.latent_dim))
+    )
+    networks = ts.make_networks(config, with_vae=True)
+    one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
+    replay = make_replay(one_step, {"action": jnp.zeros(9)}, capacity=10, segment_length=5, num_envs=2)
+    vae_state = vae.init(networks.vae, jax.random.key(1))
+    state = ts.make_train_state(networks, config, replay, jax.random.key(0), vae_state=vae_state)
+    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    forward = state.forward.replace(
+        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))})
+    )
+    update = jax.jit(
+        ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
+    )
+    new_forward, metrics = update(forward, jax.random.key(3), state.vae.params)
+    for name in ("reward/extrinsic", "reward/rnd", "rnd/loss", "sac/critic_loss", "replay/nonfinite"):
+        assert name in metrics and bool(jnp.isfinite(metrics[name]))
+    assert new_forward.rnd_reward_scale.scale != forward.rnd_reward_scale.scale
+    assert new_forward.extrinsic_reward_scale.scale != forward.extrinsic_reward_scale.scale
+    assert not jax.tree.all(
+        jax.tree.map(jnp.array_equal, forward.sac.actor_params, new_forward.sac.actor_params)
+    )
+    np.testing.assert_array_equal(
+        new_forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
+        forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
+    )
