@@ -9,9 +9,8 @@
 * VAE: reconstruction loss falls, and a linear probe from the frozen latent mean reaches held-out
   R^2 >= 0.8 on the object's pose: (cos, sin) of the valve angle; (x, y, cos, sin) of the free object.
 
-Task images come from `envs.goals`: `make_goal_examples(task, key, n)` and
-`make_random_state_images(task, key, n)`, each returning uint8 images [n, H, W, 3], or
-(images, labels) with labels a dict holding 'angle' (and 'x', 'y' for the free object) for the probe.
+Task images come from `envs.goals` (`make_goal_examples`, `make_random_state_images`); the probe's
+labels are the object's pose in each random state.
 With `--images synthetic`, a clock hand stands in: its angle for the valve, and angle plus hub
 position for the free object; goal examples are those within 0.15 rad of angle 0.
 """
@@ -64,9 +63,25 @@ def synthetic_source(size: int):
 
 
 def task_source():
-    from envs import goals  # noqa: PLC0415  (only when the renderer's module exists)
+    """(goal_examples, random_state_images) of the real tasks: pixels from `envs.goals`, and the
+    object's pose, read off the end of `state_obs`, as probe labels."""
+    from envs import goals
 
-    return goals.make_goal_examples, goals.make_random_state_images
+    def pose_labels(task, state_obs):
+        cos, sin = state_obs[:, -2], state_obs[:, -1]
+        labels = {"angle": np.arctan2(sin, cos)}
+        if task == "free_object":
+            labels.update(x=state_obs[:, -4], y=state_obs[:, -3])
+        return labels
+
+    def goal_examples(task, key, n):
+        return goals.make_goal_examples(task, key, n)["pixels"]
+
+    def random_states(task, key, n):
+        batch = goals.make_random_state_images(task, key, n)
+        return batch["pixels"], pose_labels(task, batch["state_obs"])
+
+    return goal_examples, random_states
 
 
 def probe_targets(labels: dict, names: tuple[str, ...]) -> np.ndarray:
