@@ -23,13 +23,11 @@ def run(task: str, num_envs: int, steps: int, physics: str) -> None:
     states = jax.vmap(env.reset_to)(keys, starts)
     actions = jnp.asarray(np.repeat(scripted.finger_sweep(steps)[:, None], num_envs, axis=1))
 
-    def rollout(states, actions):
-        final, measures = jax.lax.scan(
-            lambda s, a: (lambda n: (n, n.metrics["eval_measure"]))(jax.vmap(env.step)(s, a)), states, actions
-        )
-        return final, measures
+    def step(states, actions):
+        states = jax.vmap(env.step)(states, actions)
+        return states, states.metrics["eval_measure"]
 
-    program = jax.jit(rollout)
+    program = jax.jit(lambda states, actions: jax.lax.scan(step, states, actions))
     start = time.perf_counter()
     final, measures = jax.block_until_ready(program(states, actions))
     elapsed = time.perf_counter() - start

@@ -26,11 +26,12 @@ from mujoco import mjx, rollout
 PhysicsStep = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 ENGINES = ("mjx", "c", "auto")
 
-# Smallest batch at which MJX beats the C engine on all 16 host threads of a GPU machine, from
-# `python -m benchmarks.env_throughput` on an H200 host: at 4096 envs MJX led on beads (41k vs 33k
-# control steps/s) and trailed on the valve (35k vs 43k) and the free object (4k vs 19k). On a CPU
-# the C engine wins at every batch size, so `auto` never picks MJX there.
-MJX_CROSSOVER_BATCH = {"gpu": 4096}
+# Smallest batch at which `auto` picks MJX over the C engine on all host threads. From
+# `python -m benchmarks.env_throughput` on an H200 with 16 host threads: up to 4096 envs the C
+# engine won on the valve (43k vs 35k control steps/s at 4096) and the free object (19k vs 4k), and
+# lost only on beads (33k vs 41k), so MJX is picked only beyond the measured range. On a CPU the C
+# engine wins at every batch size, so `auto` never picks MJX there.
+MJX_CROSSOVER_BATCH = {"gpu": 8192}
 
 
 def choose_engine(engine: str, num_envs: int, platform: str | None = None) -> str:
@@ -63,7 +64,6 @@ class _HostStepper:
         if mujoco.mj_stateSize(model, full_physics) != 1 + model.nq + model.nv:
             raise ValueError("the C engine carries (time, qpos, qvel) only; this model has more state")
         self.model, self.substeps = model, substeps
-        self.num_threads = num_threads
         self.serial = rollout.Rollout(nthread=0)
         self.pool = rollout.Rollout(nthread=num_threads) if num_threads > 1 else self.serial
         self.datas = [mujoco.MjData(model) for _ in range(max(1, num_threads))]

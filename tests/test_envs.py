@@ -242,3 +242,13 @@ def test_c_engine_thread_pool_of_any_size_steps_any_batch(num_threads):
         actions = jnp.tile(jnp.asarray(scripted.finger_sweep(1)), (batch, 1))
         pooled, serial = (jax.jit(jax.vmap(e.step))(states, actions).physics.qpos for e in (env, reference))
         np.testing.assert_array_equal(pooled, serial)
+
+
+def test_auto_engine_follows_the_recorded_crossover():
+    from envs.physics import MJX_CROSSOVER_BATCH, choose_engine
+
+    assert choose_engine("auto", 1_000_000, "cpu") == "c"
+    crossover = MJX_CROSSOVER_BATCH["gpu"]
+    assert choose_engine("auto", crossover - 1, "gpu") == "c"
+    assert choose_engine("auto", crossover, "gpu") == "mjx"
+    assert choose_engine("mjx", 1, "cpu") == "mjx"
