@@ -139,9 +139,9 @@ def main() -> None:
                 compile_s = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
                 print(f"{task:<12} {column:<12} {batch:>6} {r['control_steps_per_s']:>12,.0f} "
                       f"{r['latency_ms']:>11.3f} {compile_s:>10}", flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"machine": machine, "results": results}, f, indent=2)
+                if args.out:  # after every cell, so a run cut short keeps what it measured
+                    with open(args.out, "w") as f:
+                        json.dump({"machine": machine, "results": results}, f, indent=2)
 
 
 if __name__ == "__main__":
