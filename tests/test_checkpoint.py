@@ -1,0 +1,211 @@
+"""Run-directory checkpoints: bitwise round trip, keep-N, config mismatch, damaged and partial checkpoints."""
+
+import dataclasses
+import enum
+import json
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from r3l_jax import checkpoint as ckpt
+from r3l_jax.config import Config
+
+
+@struct.dataclass
+class Inner:
+    weights: jax.Array
+    counts: jax.Array
+    absent: jax.Array | None
+
+
+@struct.dataclass
+class State:
+    inner: Inner
+    image: jax.Array
+    bits: jax.Array
+    key: jax.Array
+    empty: tuple
+    maybe: Inner | None
+
+
+def make_state(seed: int = 0) -> State:
+    rng = np.random.default_rng(seed)
+    weights = rng.standard_normal((3, 4)).astype(np.float32)
+    weights[0, 0] = np.nan  # payload bits must survive too
+    return State(
+        inner=Inner(jnp.asarray(weights), jnp.arange(5, dtype=jnp.int32) - 2, None),
+        image=jnp.asarray(rng.integers(0, 256, (2, 4, 4, 3), dtype=np.uint8)),
+        bits=jnp.asarray([0, 1, 2**32 - 1], dtype=jnp.uint32),
+        key=jax.random.split(jax.random.key(seed), 2),
+        empty=(),
+        maybe=None,
+    )
+
+
+CONFIG = {"sac": {"batch_size": 256, "hidden": [512, 512]}, "seed": 0}
+
+
+def bitwise_equal(a, b) -> bool:
+    def leaf_equal(x, y):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        x, y = np.asarray(x), np.asarray(y)
+        return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(jax.tree.leaves(jax.tree.map(leaf_equal, a, b)))
+
+
+def test_round_trip_is_bitwise(tmp_path):
+    state = make_state(1)
+    path = ckpt.save(tmp_path, 10, state, CONFIG)
+    assert path == tmp_path.absolute() / "checkpoints" / "10"
+    assert ckpt.latest_step(tmp_path) == 10
+    restored, step = ckpt.restore(tmp_path, make_state(2), CONFIG)
+    assert step == 10
+    assert bitwise_equal(state, restored)
+    assert restored.key.dtype == state.key.dtype
+    assert jnp.array_equal(
+        jax.random.key_data(jax.random.split(restored.key[0])), jax.random.key_data(jax.random.split(state.key[0]))
+    )
+    assert ckpt.load_config(tmp_path) == CONFIG
+
+
+def test_restore_into_abstract_like(tmp_path):
+    state = make_state(3)
+    ckpt.save(tmp_path, 0, state, CONFIG)
+    restored, _ = ckpt.restore(tmp_path, jax.eval_shape(make_state), CONFIG)
+    assert bitwise_equal(state, restored)
+
+
+def test_keeps_newest_n_and_explicit_step(tmp_path):
+    for step in (1, 2, 3, 4):
+        ckpt.save(tmp_path, step, make_state(step), CONFIG, keep=2)
+    assert ckpt.complete_steps(tmp_path) == [3, 4]
+    restored, step = ckpt.restore(tmp_path, make_state(), CONFIG, step=3)
+    assert step == 3 and bitwise_equal(restored, make_state(3))
+    ckpt.save(tmp_path, 4, make_state(7), CONFIG, keep=2)  # re-saving a step replaces it
+    assert ckpt.complete_steps(tmp_path) == [3, 4]
+    assert bitwise_equal(ckpt.restore(tmp_path, make_state(), CONFIG)[0], make_state(7))
+    with pytest.raises(FileNotFoundError):
+        ckpt.restore(tmp_path, make_state(), CONFIG, step=1)
+
+
+def test_config_mismatch_names_every_key(tmp_path):
+    ckpt.save(tmp_path, 5, make_state(), CONFIG)
+    other = {"sac": {"batch_size": 8, "hidden": [512, 512]}, "seed": 0, "new": "x"}
+    with pytest.raises(ckpt.CheckpointMismatch) as info:
+        ckpt.restore(tmp_path, make_state(), other)
+    message = str(info.value)
+    assert "sac.batch_size: checkpoint 256, this run 8" in message
+    assert 'new: checkpoint <absent>, this run "x"' in message
+    assert "hidden" not in message and "seed" not in message
+
+
+def test_shape_mismatch_is_checkpoint_error(tmp_path):
+    ckpt.save(tmp_path, 5, make_state(), CONFIG)
+    wrong = make_state().replace(bits=jnp.zeros(4, jnp.uint32))
+    with pytest.raises(ckpt.CheckpointError, match=r"\.bits: checkpoint uint32\(3,\), this run uint32\(4,\)"):
+        ckpt.restore(tmp_path, wrong, CONFIG)
+    with pytest.raises(ckpt.CheckpointError, match="tree differs"):
+        ckpt.restore(tmp_path, {"x": jnp.zeros(3)}, CONFIG)
+
+
+# Orbax's failed async reads sometimes leave an "Event loop is closed" callback behind; it is noise, not a fault.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_damaged_checkpoints_raise_checkpoint_error(tmp_path):
+    ckpt.save(tmp_path, 5, make_state(), CONFIG)
+    step_dir = tmp_path.absolute() / "checkpoints" / "5"
+    data_files = [p for p in (step_dir / "state").rglob("*") if p.is_file() and p.parent.name == "d"]
+    assert data_files
+    for p in data_files:  # every chunk truncated to half
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    with pytest.raises(ckpt.CheckpointError, match=str(step_dir)):
+        ckpt.restore(tmp_path, make_state(), CONFIG)
+
+    ckpt.save(tmp_path, 6, make_state(), CONFIG)
+    (tmp_path / "checkpoints" / "6" / "state" / "manifest.ocdbt").unlink()
+    with pytest.raises(ckpt.CheckpointError, match="checkpoints/6"):
+        ckpt.restore(tmp_path, make_state(), CONFIG, step=6)
+
+    ckpt.save(tmp_path, 7, make_state(), CONFIG, keep=5)
+    (tmp_path / "checkpoints" / "7" / "config.json").unlink()
+    assert ckpt.latest_step(tmp_path) == 6  # a checkpoint without its config is not complete
+    with pytest.raises(ckpt.CheckpointError, match="missing config.json"):
+        ckpt.restore(tmp_path, make_state(), CONFIG, step=7)
+
+    ckpt.save(tmp_path, 8, make_state(), CONFIG, keep=5)
+    (tmp_path / "checkpoints" / "8" / "manifest.json").write_text('{"format_version": 1, "leaves": [{"path"')
+    with pytest.raises(ckpt.CheckpointError, match="cannot read manifest.json"):
+        ckpt.restore(tmp_path, make_state(), CONFIG, step=8)
+    (tmp_path / "checkpoints" / "8" / "manifest.json").write_text('{"format_version": 1, "leaves": [{}]}')
+    with pytest.raises(ckpt.CheckpointError, match="malformed manifest.json"):
+        ckpt.restore(tmp_path, make_state(), CONFIG, step=8)
+
+
+def test_partial_directories_are_ignored_and_cleaned(tmp_path):
+    ckpt.save(tmp_path, 5, make_state(5), CONFIG)
+    root = tmp_path / "checkpoints"
+    # A crash while orbax wrote step 9 (its own tmp dir inside ours), one while we wrote step 8, and a
+    # half-copied step directory without config or manifest.
+    (root / ".partial-9-abcd" / "state.orbax-checkpoint-tmp-1234").mkdir(parents=True)
+    (root / ".partial-8-ef01" / "state").mkdir(parents=True)
+    (root / ".partial-8-ef01" / "config.json").write_text(json.dumps(CONFIG))
+    (root / "9.orbax-checkpoint-tmp-99").mkdir()
+    (root / "10" / "state").mkdir(parents=True)
+    assert ckpt.latest_step(tmp_path) == 5
+    restored, step = ckpt.restore(tmp_path, make_state(), CONFIG)
+    assert step == 5 and bitwise_equal(restored, make_state(5))
+    ckpt.save(tmp_path, 6, make_state(6), CONFIG)
+    assert not list(root.glob(".partial-*"))
+    assert ckpt.latest_step(tmp_path) == 6
+
+
+def test_empty_state_and_no_checkpoint(tmp_path):
+    assert ckpt.latest_step(tmp_path) is None
+    with pytest.raises(FileNotFoundError):
+        ckpt.restore(tmp_path, {}, CONFIG)
+    ckpt.save(tmp_path, 0, {"a": None, "b": ()}, CONFIG)
+    assert ckpt.restore(tmp_path, {"a": None, "b": ()}, CONFIG) == ({"a": None, "b": ()}, 0)
+
+
+class Mode(enum.Enum):
+    FAST = "fast"
+
+
+@dataclasses.dataclass(frozen=True)
+class Small:
+    mode: Mode = Mode.FAST
+    kind: Literal["a", "b"] = "a"
+    pairs: tuple[tuple[str, int], ...] = (("x", 1),)
+
+
+def test_config_to_dict_is_json_and_round_trips_through_a_checkpoint(tmp_path):
+    assert ckpt.config_to_dict(Small()) == {"mode": "fast", "kind": "a", "pairs": [["x", 1]]}
+    config = ckpt.config_to_dict(Config())
+    assert config["sac"]["batch_size"] == 256 and config["obs"]["image_shape"] == [32, 32, 3]
+    json.dumps(config)
+    ckpt.save(tmp_path, 1, {"x": jnp.zeros(2)}, config)
+    ckpt.restore(tmp_path, {"x": jnp.zeros(2)}, config)
+    changed = ckpt.config_to_dict(dataclasses.replace(Config(), sac=dataclasses.replace(Config().sac, batch_size=8)))
+    with pytest.raises(ckpt.CheckpointMismatch, match="sac.batch_size: checkpoint 256, this run 8"):
+        ckpt.restore(tmp_path, {"x": jnp.zeros(2)}, changed)
+    with pytest.raises(TypeError, match=r"config\.f"):
+        ckpt.config_to_dict({"f": object()})
+
+
+def test_failed_save_leaves_previous_checkpoint_latest(tmp_path, monkeypatch):
+    ckpt.save(tmp_path, 1, make_state(1), CONFIG)
+
+    def fail_after_state(path, obj):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt, "_write_json", fail_after_state)
+    with pytest.raises(OSError, match="disk full"):
+        ckpt.save(tmp_path, 2, make_state(2), CONFIG)
+    assert ckpt.latest_step(tmp_path) == 1
+    assert not list((tmp_path / "checkpoints").glob(".partial-*"))
+    assert bitwise_equal(ckpt.restore(tmp_path, make_state(), CONFIG)[0], make_state(1))
