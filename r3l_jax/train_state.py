@@ -31,7 +31,7 @@ class PolicyState:
     sac: sac.SACState
     rnd: rnd.RNDState | None
     vice: vice.VICEState | None
-    replay: ReplayState
+    replay: ReplayState | None  # None: the policy learns from another policy's buffer (one shared D)
     extrinsic_reward_scale: RunningScale
     rnd_reward_scale: RunningScale
 
@@ -112,7 +112,7 @@ def make_updates(networks: Networks, config: Config) -> Updates:
 
 
 def make_policy_state(
-    networks: Networks, config: Config, replay: Replay, learners: PolicyLearners, key: jax.Array
+    networks: Networks, config: Config, replay: Replay | None, learners: PolicyLearners, key: jax.Array
 ) -> PolicyState:
     key_sac, key_rnd, key_vice = jax.random.split(key, 3)
     for name, wanted, nets in (("vice", learners.vice, networks.vice), ("rnd", learners.rnd, networks.rnd)):
@@ -122,7 +122,7 @@ def make_policy_state(
         sac=sac.init(networks.sac, config, key_sac),
         rnd=rnd.init(networks.rnd, config, key_rnd) if learners.rnd else None,
         vice=vice.init(networks.vice, config, key_vice) if learners.vice else None,
-        replay=replay.init(),
+        replay=None if replay is None else replay.init(),
         extrinsic_reward_scale=init_running_scale(),
         rnd_reward_scale=init_running_scale(),
     )
@@ -137,17 +137,20 @@ def make_train_state(
     forward: PolicyLearners = R3L_FORWARD,
     perturb: PolicyLearners | None = R3L_PERTURB,
     vae_state: vae.VAEState | None = None,
+    shared_replay: bool = False,
 ) -> TrainState:
     """A fresh train state (R3L's learners by default). Pure in `key`, so `jax.vmap` over seeds works.
 
     `vae_state` is a pretrained VAE (`vae.pretrain`) to keep frozen, or None for no VAE.
+    `shared_replay`: one buffer D for both policies, held by the forward policy (Algorithm 1);
+    otherwise each policy has its own (the authors' code).
     """
     key_forward, key_perturb, key_rest = jax.random.split(key, 3)
     return TrainState(
         forward=make_policy_state(networks, config, replay, forward, key_forward),
         perturb=None
         if perturb is None
-        else make_policy_state(networks, config, replay, perturb, key_perturb),
+        else make_policy_state(networks, config, None if shared_replay else replay, perturb, key_perturb),
         vae=vae_state,
         env_steps=counters.zero(),
         grad_steps=counters.zero(),
@@ -158,10 +161,10 @@ def make_train_state(
 def make_policy_update(
     networks: Networks, config: Config, replay: Replay, weights: RewardWeights
 ) -> Callable[..., tuple[PolicyState, dict]]:
-    """`update(policy_state, key, vae_params=None) -> (policy_state, metrics)`: Algorithm 1's
-    per-env-step update of one policy.
+    """`update(policy_state, key, vae_params=None, replay_state=None) -> (policy_state, metrics)`:
+    Algorithm 1's per-env-step update of one policy.
 
-    Samples a batch from the policy's own replay; computes the reward on the batch's current
+    Samples a batch from the policy's own replay (or from `replay_state`, a buffer it shares); computes the reward on the batch's current
     observations s_t with the current classifier (as the authors' code does, rather than storing
     it); takes one RND predictor step on the same batch; updates both running scales; takes one
     SAC step. The VICE classifier is trained separately (`vice.make_update`, n_VICE per epoch).
@@ -172,9 +175,12 @@ def make_policy_update(
     vice_reward = None if networks.vice is None else vice.make_reward(networks.vice, config)
     scale_args = {"coefficient": config.reward_scale_coefficient, "floor": config.reward_scale_floor}
 
-    def update(policy: PolicyState, key: jax.Array, vae_params: Any = None) -> tuple[PolicyState, dict]:
+    def update(
+        policy: PolicyState, key: jax.Array, vae_params: Any = None, replay_state: ReplayState | None = None
+    ) -> tuple[PolicyState, dict]:
         key_sample, key_sac = jax.random.split(key)
-        batch = replay.sample(policy.replay, key_sample, config.sac.batch_size)
+        replay_state = policy.replay if replay_state is None else replay_state
+        batch = replay.sample(replay_state, key_sample, config.sac.batch_size)
         reward, metrics = jnp.zeros(config.sac.batch_size), {}
         extrinsic_scale, rnd_scale = policy.extrinsic_reward_scale, policy.rnd_reward_scale
         rnd_state = policy.rnd

@@ -1,0 +1,372 @@
+"""R3L's collect-and-update cycle (Algorithm 1 of the paper) as pure functions of one run state.
+
+One call of the cycle, for every seed at once (`jax.vmap`):
+
+    for each policy of the method (the task policy pi_0, then the second policy pi_1 if any):
+        H env steps with that policy, each followed by `updates_per_step` updates of that policy
+        (replay sample -> reward from the current classifier / RND / true reward, each divided
+        by its running std -> RND predictor step -> SAC step); the turn's H transitions then
+        enter the replay (Algorithm 1, line "D <- D u tau_i")
+    n_VICE steps of each classifier: goal examples against negatives from the policy's replay
+
+The environment is never reset unless the method is episodic (then before every turn of the
+task policy, so an episode is one turn of H steps and the replay's segments never straddle a
+reset). Metrics are the means over the cycle's steps, returned once per call.
+
+How the program is cut: on an accelerator the cycle is one jitted program (a `lax.scan` of H
+steps per turn). XLA:CPU runs convolution gradients inside a rolled loop body 15-36x slower than
+the same body as its own program (benchmarks/update_throughput.py), so on a CPU the same pure
+functions are compiled one env step at a time and driven from Python; state stays on the device
+and metrics still come back once per cycle. `program="cycle"` or `"step"` forces either.
+
+Deviations from the authors' code (kept as options where they change results): one replay D
+shared by both policies, as Algorithm 1 says (`shared_replay=False`: one pool per policy, VICE
+negatives from the task policy's pool, as the code did); n_VICE steps once per alternation cycle,
+as the issue of this module specifies, where Algorithm 1 trains after every turn and the code
+after every 2000 env steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs
+from r3l_jax import counters, methods, sac, vae, vice
+from r3l_jax import train_state as ts
+from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.replay import Replay, make_replay
+
+# The authors' frozen VAE per task (latent size, beta): facts section 4.5.
+VAE_SIZES = {"valve": (16, 0.5), "beads": (16, 1.0), "free_object": (32, 0.5)}
+
+
+@dataclasses.dataclass(frozen=True)
+class IterationConfig:
+    """Static settings of the iteration; the learners' sizes are in `learner` (obs specs are
+    derived from the method and the task by `learner_config`, so they are not set here)."""
+
+    task: str = "valve"
+    method: str = "r3l"
+    learner: Config = Config()
+    # H: steps of a turn before the other policy takes over, and of an evaluation rollout. 50 is
+    # MAX_PATH_LENGTH of the authors' last R3L-era configs (facts section 2.4).
+    turn_length: int = 50
+    # Environments per seed: 1 is one robot, as in the paper; more is a farm sharing one learner.
+    num_envs: int = 1
+    # Gradient steps of the acting policy per batched env step; the update-to-data ratio is
+    # updates_per_step / num_envs (1, as the authors, for one env).
+    updates_per_step: int = 1
+    vice_steps: int = 5  # n_VICE per cycle
+    replay_capacity: int = 500_000  # transitions per buffer
+    shared_replay: bool = True
+    image_size: int = 32
+    physics: str = "auto"
+    # Which of the task's reset states a reset controller learns toward (`envs.Task.reset_goals`).
+    reset_goal: int = 0
+    program: Literal["auto", "cycle", "step"] = "auto"
+
+    def __post_init__(self):
+        if self.task not in envs.TASKS:
+            raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(envs.TASKS)}")
+        methods.get(self.method)
+        for name in ("turn_length", "num_envs", "updates_per_step", "replay_capacity"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.vice_steps < 0:
+            raise ValueError(f"vice_steps must be >= 0, got {self.vice_steps}")
+        if self.program not in ("auto", "cycle", "step"):
+            raise ValueError(f"program must be 'auto', 'cycle' or 'step', got {self.program!r}")
+
+    @property
+    def method_spec(self) -> methods.Method:
+        return methods.get(self.method)
+
+
+def default_learner(task: str, base: Config = Config()) -> Config:
+    """The paper's learners with the authors' VAE size for `task`."""
+    latent_dim, beta = VAE_SIZES[task]
+    return dataclasses.replace(base, vae=dataclasses.replace(base.vae, latent_dim=latent_dim, beta=beta))
+
+
+def learner_config(config: IterationConfig, state_dim: int) -> Config:
+    """`config.learner` with what each network observes set from the method."""
+    method, learner = config.method_spec, config.learner
+    obs = pixel_obs_spec(config.image_size) if method.observation == "pixels" else state_obs_spec(state_dim)
+    sac_obs = latent_obs_spec(learner.vae.latent_dim) if method.encoder == "vae" else None
+    return dataclasses.replace(learner, obs=obs, sac=dataclasses.replace(learner.sac, obs=sac_obs))
+
+
+@struct.dataclass
+class Segment:
+    """The turn being collected: observations [H + 1, E, ...], transitions [H, E, ...]."""
+
+    observations: dict
+    transitions: dict
+
+
+@struct.dataclass
+class RunState:
+    """Everything one seed carries from cycle to cycle (a checkpoint is exactly this)."""
+
+    train: ts.TrainState
+    env: envs.State  # leaves [E, ...]
+    segment: Segment
+    turn_step: jax.Array  # index of the next step within the current turn
+
+
+@struct.dataclass
+class GoalExamples:
+    """Success examples for each classifier, as observation dicts [N, ...] (shared by all seeds)."""
+
+    forward: dict | None
+    second: dict | None
+
+
+class Iteration(NamedTuple):
+    """The built program. `init(key, vae_state)` and `cycle(states, goals)` take and return
+    seed-batched states; `cycle` donates its input."""
+
+    config: IterationConfig
+    learner: Config
+    env: envs.Env
+    networks: ts.Networks
+    replay: Replay
+    init: Callable[[jax.Array, Any], RunState]
+    cycle: Callable[[RunState, GoalExamples], tuple[RunState, dict]]
+    env_steps_per_cycle: int
+    program: str
+
+
+def _roles(method: methods.Method) -> tuple[tuple[str, methods.PolicyRole], ...]:
+    # The second policy lives in the train state's `perturb` slot, whichever role it plays.
+    return (("forward", method.forward),) + (() if method.second is None else (("perturb", method.second),))
+
+
+def _mean_metrics(metrics: dict) -> dict:
+    return jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
+
+
+def _prefixed(prefix: str, metrics: dict) -> dict:
+    return {f"{prefix}/{name}": value for name, value in metrics.items()}
+
+
+def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | None = None) -> Iteration:
+    """Build the env, the learners and the seed-batched, jitted cycle for `config`."""
+    method = config.method_spec
+    env = envs.load(
+        config.task,
+        physics=config.physics,
+        num_envs=num_seeds * config.num_envs,
+        image_size=config.image_size if method.observation == "pixels" else None,
+    )
+    learner = learner_config(config, env.state_obs_size)
+    networks = ts.make_networks(
+        learner, with_vice=method.uses_vice, with_rnd=method.uses_rnd, with_vae=method.encoder == "vae"
+    )
+    H, E = config.turn_length, config.num_envs
+    stores_true_reward = any(role.extrinsic == "true" for role in method.roles)
+
+    def observe(env_state: envs.State, vae_state) -> dict:
+        """What the learners see of a batch of env states (and what the replay keeps)."""
+        if method.observation == "state":
+            return {"state": env_state.metrics["state_obs"]}
+        obs = dict(env_state.obs)
+        if method.encoder == "vae":
+            # Stored once at collection, so no SAC update of a VAE method runs a convolution.
+            obs["latent"] = vae.encode(networks.vae, vae_state.params, obs["pixels"])
+        return obs
+
+    def transition(next_env: envs.State, action: jax.Array) -> dict:
+        return {"action": action, **({"reward": next_env.reward} if stores_true_reward else {})}
+
+    example_env = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(0), E))
+    example_vae = (
+        jax.eval_shape(vae.init, networks.vae, jax.random.key(0)) if method.encoder == "vae" else None
+    )
+    one_obs = jax.eval_shape(observe, example_env, example_vae)
+    one_transition = jax.eval_shape(transition, example_env, jnp.zeros((E, env.action_size)))
+    replay = make_replay(
+        jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), one_obs),
+        jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), one_transition),
+        capacity=config.replay_capacity,
+        segment_length=H,
+        num_envs=E,
+        num_seeds=num_seeds * (1 if config.shared_replay or method.second is None else 2),
+        memory_bytes=memory_bytes,
+    )
+    roles = _roles(method)
+    policy_updates = {
+        name: ts.make_policy_update(networks, learner, replay, ts.RewardWeights(role.extrinsic_weight, role.rnd_weight))
+        for name, role in roles
+    }
+    vice_update = None if networks.vice is None else vice.make_update(networks.vice, learner)
+
+    def learners(role: methods.PolicyRole) -> ts.PolicyLearners:
+        return ts.PolicyLearners(vice=role.extrinsic == "vice", rnd=role.rnd)
+
+    def init(key: jax.Array, vae_state) -> RunState:
+        key_train, key_env = jax.random.split(key)
+        train = ts.make_train_state(
+            networks,
+            learner,
+            replay,
+            key_train,
+            forward=learners(method.forward),
+            perturb=None if method.second is None else learners(method.second),
+            vae_state=vae_state,
+            shared_replay=config.shared_replay,
+        )
+        env_state = jax.vmap(env.reset)(jax.random.split(key_env, E))
+        segment = Segment(
+            jax.tree.map(lambda s: jnp.zeros((H + 1,) + s.shape, s.dtype), one_obs),
+            jax.tree.map(lambda s: jnp.zeros((H,) + s.shape, s.dtype), one_transition),
+        )
+        return RunState(train, env_state, segment, jnp.zeros((), jnp.int32))
+
+    def replay_of(train: ts.TrainState, name: str):
+        own = getattr(train, name).replay
+        return train.forward.replay if own is None else own
+
+    def write(buffer: dict, index: jax.Array, item: dict) -> dict:
+        return jax.tree.map(lambda b, x: b.at[index].set(x), buffer, item)
+
+    def env_step(run: RunState, name: str) -> tuple[RunState, dict]:
+        """One batched env step of policy `name`, then its updates (Algorithm 1's inner loop)."""
+        train = run.train
+        key, key_act, key_update = jax.random.split(train.key, 3)
+        obs = observe(run.env, train.vae)
+        policy = getattr(train, name)
+        action = sac.act(networks.sac, policy.sac, obs, key_act)
+        next_env = jax.vmap(env.step)(run.env, action)
+        segment = Segment(
+            write(run.segment.observations, run.turn_step, obs),
+            write(run.segment.transitions, run.turn_step, transition(next_env, action)),
+        )
+        buffer = replay_of(train, name)
+        ready = buffer.num_segments > 0  # updates start once one turn is stored (the authors: 50 samples)
+        metrics = {}
+        for update_key in jax.random.split(key_update, config.updates_per_step):
+            updated, update_metrics = policy_updates[name](policy, update_key, replay_state=buffer)
+            policy = jax.tree.map(lambda new, old: jnp.where(ready, new, old), updated, policy)
+            metrics = update_metrics
+        train = train.replace(
+            **{name: policy},
+            key=key,
+            env_steps=counters.add(train.env_steps, E),
+            grad_steps=counters.add(train.grad_steps, jnp.where(ready, config.updates_per_step, 0)),
+        )
+        measures = {
+            f"train/{k}": jnp.mean(next_env.metrics[k].astype(jnp.float32))
+            for k in ("eval_measure", "success", "true_reward", "physics_diverged", "nan_action")
+        }
+        return RunState(train, next_env, segment, run.turn_step + 1), {**metrics, **measures}
+
+    def begin_turn(run: RunState, name: str) -> RunState:
+        if method.resets != "episodic" or name != "forward":
+            return run
+        key, key_start, key_state = jax.random.split(run.train.key, 3)
+        starts = jax.vmap(env.task.sample_start)(jax.random.split(key_start, E))
+        env_state = jax.vmap(env.reset_to)(jax.random.split(key_state, E), starts)
+        return run.replace(env=env_state, train=run.train.replace(key=key))
+
+    def end_turn(run: RunState, name: str) -> RunState:
+        """The state the turn ended in completes the segment, which enters the policy's replay."""
+        train = run.train
+        observations = write(run.segment.observations, H, observe(run.env, train.vae))
+        owner = name if getattr(train, name).replay is not None else "forward"
+        policy = getattr(train, owner)
+        policy = policy.replace(replay=replay.add(policy.replay, observations, run.segment.transitions))
+        return run.replace(train=train.replace(**{owner: policy}), turn_step=jnp.zeros((), jnp.int32))
+
+    def vice_step(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
+        """One step of every classifier: `batch_size` goal examples against as many replay images."""
+        train, metrics = run.train, {}
+        key, *keys = jax.random.split(train.key, 1 + len(roles))
+        batch = learner.vice.batch_size
+        for (name, role), step_key in zip(roles, keys):
+            if role.extrinsic != "vice":
+                continue
+            examples = goals.forward if role.goal == "task" else goals.second
+            key_goal, key_negative, key_update = jax.random.split(step_key, 3)
+            pick = jax.random.randint(key_goal, (batch,), 0, jax.tree.leaves(examples)[0].shape[0])
+            positives = jax.tree.map(lambda x: x[pick], examples)
+            negatives = replay.sample(replay_of(train, name), key_negative, batch)["obs"]
+            policy = getattr(train, name)
+            classifier, step_metrics = vice_update(policy.vice, positives, negatives, key_update)
+            train = train.replace(**{name: policy.replace(vice=classifier)})
+            metrics.update(_prefixed(name, step_metrics))
+        return run.replace(train=train.replace(key=key)), metrics
+
+    program = config.program
+    if program == "auto":
+        program = "step" if jax.default_backend() == "cpu" else "cycle"
+    seeds = jax.vmap
+    has_vice = any(role.extrinsic == "vice" for _, role in roles) and config.vice_steps > 0
+
+    if program == "cycle":
+
+        def one_cycle(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
+            metrics = {}
+            for name, _ in roles:
+                run = begin_turn(run, name)
+                run, turn = jax.lax.scan(lambda r, _, name=name: env_step(r, name), run, None, length=H)
+                metrics.update(_prefixed(name, _mean_metrics(turn)))
+                run = end_turn(run, name)
+            if has_vice:
+                run, vice_metrics = jax.lax.scan(lambda r, _: vice_step(r, goals), run, None, length=config.vice_steps)
+                metrics.update(_mean_metrics(vice_metrics))
+            return run, metrics
+
+        cycle = jax.jit(seeds(one_cycle, in_axes=(0, None)), donate_argnums=0)
+    else:
+        compiled_step = {
+            name: jax.jit(seeds(lambda r, name=name: env_step(r, name)), donate_argnums=0) for name, _ in roles
+        }
+        compiled_begin = {name: jax.jit(seeds(lambda r, name=name: begin_turn(r, name)), donate_argnums=0) for name, _ in roles}
+        compiled_end = {name: jax.jit(seeds(lambda r, name=name: end_turn(r, name)), donate_argnums=0) for name, _ in roles}
+        compiled_vice = jax.jit(seeds(vice_step, in_axes=(0, None)), donate_argnums=0)
+        stacked_mean = jax.jit(lambda ms: jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), axis=0), *ms))
+
+        def cycle(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
+            metrics = {}
+            for name, _ in roles:
+                run = compiled_begin[name](run)
+                turn = []
+                for _ in range(H):
+                    run, step_metrics = compiled_step[name](run)
+                    turn.append(step_metrics)
+                metrics.update(_prefixed(name, stacked_mean(turn)))
+                run = compiled_end[name](run)
+            if has_vice:
+                steps = []
+                for _ in range(config.vice_steps):
+                    run, step_metrics = compiled_vice(run, goals)
+                    steps.append(step_metrics)
+                metrics.update(stacked_mean(steps))
+            return run, metrics
+
+    return Iteration(
+        config=config,
+        learner=learner,
+        env=env,
+        networks=networks,
+        replay=replay,
+        init=jax.jit(seeds(init)),
+        cycle=cycle,
+        env_steps_per_cycle=H * E * len(roles),
+        program=program,
+    )
+
+
+def goal_observations(method: methods.Method, examples: dict[str, np.ndarray]) -> dict:
+    """The part of `envs.goals` examples a classifier reads: the image, or the state vector."""
+    if method.observation == "state":
+        return {"state": jnp.asarray(examples["state_obs"])}
+    return {"pixels": jnp.asarray(examples["pixels"])}
