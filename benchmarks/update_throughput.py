@@ -75,10 +75,10 @@ def vice_case(config: Config) -> Case:
 
     def init(key):
         k_state, k_goal, k_negative = jax.random.split(key, 3)
-        images = [random_observation(config.obs, k, n)["pixels"] for k in (k_goal, k_negative)]
-        return vice.init(networks, config, k_state), images
+        observations = [random_observation(config.obs, k, n) for k in (k_goal, k_negative)]
+        return vice.init(networks, config, k_state), observations
 
-    return Case("vice", init, lambda state, images, key: update(state, *images, key)[0])
+    return Case("vice", init, lambda state, observations, key: update(state, *observations, key)[0])
 
 
 def rnd_case(config: Config) -> Case:

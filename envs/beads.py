@@ -57,9 +57,9 @@ SCENE = SceneSpec(
 )
 
 
-def measures(offsets: jax.Array) -> dict[str, jax.Array]:
+def measures_toward(offsets: jax.Array, goal: jax.Array) -> dict[str, jax.Array]:
     """True reward: minus the beads' mean distance to their goals (paper, App. C)."""
-    distances = jnp.abs(offsets - GOAL)
+    distances = jnp.abs(offsets - goal)
     mean_distance = jnp.mean(distances)
     return {
         "bead_positions": NOMINAL_X + offsets,
@@ -82,6 +82,7 @@ TASK = Task(
     scene=SCENE,
     camera=Camera(lookat=(0.0, 0.046, -0.016), distance=0.37, azimuth=90.0, elevation=-45.0),
     goal=GOAL,
+    reset_goals=np.zeros((1, 4), np.float32),  # all four beads in the middle
     initial_object_state=np.zeros(4, np.float32),
     # The eight starts of the authors' evaluation, the goal (2 left, 2 right) among them.
     eval_starts=np.array(
@@ -98,7 +99,7 @@ TASK = Task(
         np.float32,
     ),
     object_qpos=lambda state: state,
-    measures=measures,
+    measures_toward=measures_toward,
     state_features=lambda offsets: offsets,
     sample_start=sample_start,
     horizon=50,

@@ -76,12 +76,12 @@ def object_qpos(pose: jax.Array) -> jax.Array:
     return jnp.stack([x, y, REST_HEIGHT, jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
 
 
-def measures(qpos: jax.Array) -> dict[str, jax.Array]:
+def measures_toward(qpos: jax.Array, goal: jax.Array) -> dict[str, jax.Array]:
     """True reward -2 log||dxy|| - log|dtheta| (paper, App. C), with the authors' offsets
     (0.01 m, 0.005 rad) so it stays finite at the goal; pose distance ||dxy||/0.25 m + |dtheta|/pi."""
     xy, yaw = qpos[:2], yaw_of(qpos[3:7])
-    position_error = jnp.linalg.norm(xy - GOAL[:2])
-    angle_error = angle_distance(yaw, GOAL[2])
+    position_error = jnp.linalg.norm(xy - goal[:2])
+    angle_error = angle_distance(yaw, goal[2])
     pose_distance = position_error / POSITION_SCALE + angle_error / math.pi
     return {
         "object_pose": jnp.concatenate([xy, yaw[None]]),
@@ -110,6 +110,8 @@ TASK = Task(
     scene=SCENE,
     camera=Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0),
     goal=GOAL,
+    # The three reset states the paper pairs with the goal, one per reset-controller run (App. C).
+    reset_goals=np.array([[0.05, 0.05, _PI / 2], [0.0, 0.0, -_PI / 6], [-0.04, -0.04, -_PI / 2]], np.float32),
     initial_object_state=np.zeros(3, np.float32),
     # The paper's 15 starts: the goal, three more yaws at the centre, and eleven poses spread over
     # the arena and the yaw circle, each clear of the walls and of the claw in its reset pose.
@@ -134,7 +136,7 @@ TASK = Task(
         np.float32,
     ),
     object_qpos=object_qpos,
-    measures=measures,
+    measures_toward=measures_toward,
     state_features=state_features,
     sample_start=sample_start,
     horizon=50,

@@ -1,7 +1,8 @@
 """Goal examples for VICE, random-state images for the VAE, and a user's own goal photos.
 
-* ``make_goal_examples(task, key, n)``: simulated observations of success, collected the way the
-  authors collected theirs (paper section 4.7, facts section 4.7).
+* ``make_goal_examples(task, key, n, goal=None)``: simulated observations of success, collected the
+  way the authors collected theirs (paper section 4.7, facts section 4.7); toward the task's goal,
+  or toward any object state such as a reset controller's ``task.reset_goals[i]``.
 * ``make_random_state_images(task, key, n)``: observations of random states, for VAE pretraining.
 * ``save_examples`` / ``load_examples``: the same batches as ``.npz``, checked on load.
 * ``load_goal_images(folder, size)``: the real-robot path, where goal images are all a user
@@ -20,7 +21,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 import envs
-from envs import beads, free_object
+from envs import beads, dclaw
 from envs.env import Env, State
 from envs.task import Task, angle_distance
 
@@ -77,15 +78,25 @@ def load_goal_images(folder: str | Path, size: int = 32) -> np.ndarray:
 
 # The authors' thresholds for keeping a state as a goal example (tighter than, or as tight as,
 # each task's success test, which an example must also pass): valve and free-object yaw within
-# 0.15 rad, free-object position within 3.5 cm, every bead within 1.5 cm.
-def _near_goal(task: Task, metrics: dict[str, jax.Array]) -> jax.Array:
+# 0.15 rad, free-object position within 3.5 cm, every bead within 1.5 cm, all of `goal`.
+def _near_goal(task: Task, measures: dict[str, jax.Array], goal: jax.Array) -> jax.Array:
+    """Which states, given their `measures_toward(.., goal)`, pass those thresholds."""
     if task.name == "valve":
-        return metrics["eval_measure"] < 0.15
+        return measures["eval_measure"] < 0.15
     if task.name == "beads":
-        return jnp.all(jnp.abs(metrics["bead_positions"] - beads.NOMINAL_X - beads.GOAL) < 0.015, axis=-1)
-    pose = metrics["object_pose"]
-    position_error = jnp.linalg.norm(pose[..., :2] - free_object.GOAL[:2], axis=-1)
-    return (position_error < 0.035) & (angle_distance(pose[..., 2], free_object.GOAL[2]) < 0.15)
+        return jnp.all(jnp.abs(measures["bead_positions"] - beads.NOMINAL_X - goal) < 0.015, axis=-1)
+    pose = measures["object_pose"]
+    position_error = jnp.linalg.norm(pose[..., :2] - goal[:2], axis=-1)
+    return (position_error < 0.035) & (angle_distance(pose[..., 2], goal[2]) < 0.15)
+
+
+def _goal_or_default(task: Task, goal: np.ndarray | None) -> np.ndarray:
+    """`goal` as a float32 object state (the task's goal when None), its shape checked."""
+    goal = task.goal if goal is None else np.asarray(goal, np.float32)
+    if goal.shape != (task.object_state_size,):
+        raise ValueError(f"{task.name}: a goal is an object state of shape ({task.object_state_size},), "
+                         f"got {goal.shape}")
+    return goal
 
 
 HOLD_STEPS = 4  # each random claw command is held this many control steps
@@ -115,22 +126,27 @@ def _flatten(states: State, chosen: np.ndarray) -> State:
     return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[chosen], states)
 
 
-def goal_states(env: Env, key: jax.Array, n: int, max_rollouts: int = 4096) -> State:
-    """`n` states of success (a batch), collected as the authors collected goal examples: the
-    object started near the goal (valve +-0.05 rad, free object +-1 cm and +-0.05 rad, beads
-    +-1 cm), the claw driven by random held commands, and every state kept whose object is still
-    within the authors' goal thresholds and passes the task's success test."""
+def goal_states(env: Env, key: jax.Array, n: int, goal: np.ndarray | None = None, max_rollouts: int = 4096) -> State:
+    """`n` states of success toward `goal` (an object state; default the task's goal), collected
+    as the authors collected goal examples: the object started near the goal (valve +-0.05 rad,
+    free object +-1 cm and +-0.05 rad, beads +-1 cm), the claw driven by random held commands,
+    and every state kept whose object is still within the authors' goal thresholds of `goal` and
+    passes the task's success test toward it. The states' own metrics measure toward the task's goal."""
+    goal = _goal_or_default(env.task, goal)
     jitter = {"valve": 0.05, "beads": 0.01, "free_object": np.array([0.01, 0.01, 0.05])}[env.name]
+    measure = jax.jit(jax.vmap(lambda qpos: env.task.measures_toward(qpos[dclaw.NUM_JOINTS :], goal)))
     rollouts = max(1, -(-2 * n // DECISIONS))
     while True:
         key, key_starts, key_rollouts, key_pick = jax.random.split(key, 4)
         noise = jax.random.uniform(key_starts, (rollouts, env.task.object_state_size), minval=-1, maxval=1)
-        states = _random_claw_rollouts(env, key_rollouts, env.task.goal + noise * jitter)
-        keep = np.asarray(_near_goal(env.task, states.metrics) & states.metrics["success"]).reshape(-1)
+        states = _random_claw_rollouts(env, key_rollouts, goal + noise * jitter)
+        measures = measure(states.physics.qpos.reshape(-1, states.physics.qpos.shape[-1]))
+        keep = np.asarray(_near_goal(env.task, measures, goal) & measures["success"])
         if keep.sum() >= n:
             return _flatten(states, np.asarray(jax.random.choice(key_pick, np.flatnonzero(keep), (n,), replace=False)))
         if rollouts >= max_rollouts:
-            raise RuntimeError(f"{env.name}: only {keep.sum()} goal examples in {rollouts * DECISIONS} states")
+            raise RuntimeError(f"{env.name}: only {keep.sum()} examples near goal {goal.tolist()} "
+                               f"in {rollouts * DECISIONS} states")
         rollouts *= 2
 
 
@@ -157,10 +173,13 @@ def _envs(task: str, overrides: dict) -> tuple[Env, Env]:
     return envs.load(task, **{**overrides, "image_size": None}), envs.load(task, **overrides)
 
 
-def make_goal_examples(task: str, key: jax.Array, n: int = 200, **env_overrides) -> dict[str, np.ndarray]:
-    """`n` observations of success (see `goal_states`) as numpy arrays with n rows."""
+def make_goal_examples(
+    task: str, key: jax.Array, n: int = 200, goal: np.ndarray | None = None, **env_overrides
+) -> dict[str, np.ndarray]:
+    """`n` observations of success toward `goal` (default the task's goal; see `goal_states`) as
+    numpy arrays with n rows."""
     env, pixel_env = _envs(task, env_overrides)
-    return observation_batch(goal_states(env, key, n), pixel_env)
+    return observation_batch(goal_states(env, key, n, goal), pixel_env)
 
 
 def make_random_state_images(task: str, key: jax.Array, n: int, **env_overrides) -> dict[str, np.ndarray]:

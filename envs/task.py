@@ -18,19 +18,22 @@ class Task:
     """A D'Claw task, as pure functions of its low-dimensional object state.
 
     The object state is what an evaluation start or a goal names: the valve angle, the four bead
-    offsets, or the free object's (x, y, yaw). `measures(object_qpos)` returns the true reward,
-    the evaluation measure, success and the object pose, all of which go to `metrics` and never
-    into a pixel policy's observation.
+    offsets, or the free object's (x, y, yaw). `measures_toward(object_qpos, goal)` returns the
+    true reward, the evaluation measure and success toward any goal object state, and the object
+    pose; `measures(object_qpos)` is that at the task's goal, and goes to `metrics`, never into a
+    pixel policy's observation. `reset_goals` are the reset-controller baseline's reset states, one
+    per row (paper, App. C; facts section 4.8).
     """
 
     name: str
     scene: SceneSpec
     camera: Camera  # the authors' free camera for the task
     goal: np.ndarray
+    reset_goals: np.ndarray
     initial_object_state: np.ndarray
     eval_starts: np.ndarray
     object_qpos: Callable[[jax.Array], jax.Array]
-    measures: Callable[[jax.Array], dict[str, jax.Array]]
+    measures_toward: Callable[[jax.Array, jax.Array], dict[str, jax.Array]]
     state_features: Callable[[jax.Array], jax.Array]
     sample_start: Callable[[jax.Array], jax.Array]
     horizon: int
@@ -38,6 +41,9 @@ class Task:
     @property
     def object_state_size(self) -> int:
         return self.goal.shape[0]
+
+    def measures(self, object_qpos: jax.Array) -> dict[str, jax.Array]:
+        return self.measures_toward(object_qpos, self.goal)
 
 
 def angle_distance(a: jax.Array, b: jax.Array) -> jax.Array:

@@ -34,10 +34,10 @@ SCENE = SceneSpec(
 )
 
 
-def measures(object_qpos: jax.Array) -> dict[str, jax.Array]:
+def measures_toward(object_qpos: jax.Array, goal: jax.Array) -> dict[str, jax.Array]:
     """True reward -log|dtheta| (paper, App. C; 1e-10 keeps it finite as in the authors' code)."""
     angle = object_qpos[0]
-    distance = angle_distance(angle, GOAL_ANGLE)
+    distance = angle_distance(angle, goal[0])
     return {
         "object_angle": angle,
         "true_reward": -jnp.log(distance + 1e-10),
@@ -59,11 +59,12 @@ TASK = Task(
     scene=SCENE,
     camera=Camera(lookat=(0.02, 0.004, 0.09), distance=0.30, azimuth=180.0, elevation=-50.0),
     goal=np.array([GOAL_ANGLE], np.float32),
+    reset_goals=np.array([[-GOAL_ANGLE]], np.float32),  # the opposite angle
     initial_object_state=np.zeros(1, np.float32),
     # Eight angles 45 degrees apart, the goal among them (paper, App. C).
     eval_starts=np.linspace(-math.pi, math.pi, 8, endpoint=False, dtype=np.float32)[:, None],
     object_qpos=lambda state: state,
-    measures=measures,
+    measures_toward=measures_toward,
     state_features=state_features,
     sample_start=sample_start,
     horizon=50,

@@ -131,10 +131,10 @@ def vice_evidence(config: Config, source, task: str, key: jax.Array, steps: int,
     losses = []
     batches = zip(minibatches(keys[5], n, batch, steps), minibatches(keys[6], n, batch, steps), strict=True)
     for (i, j), key_step in zip(batches, jax.random.split(keys[7], steps), strict=True):
-        state, metrics = update(state, goal[i], negative[j], key_step)
+        state, metrics = update(state, {"pixels": goal[i]}, {"pixels": negative[j]}, key_step)
         losses.append(float(metrics["vice/loss"]))
-    score = jax.jit(networks.classifier.apply)
-    auc = float(vice.roc_auc(score(state.params, held_goal), score(state.params, held_random)))
+    score = jax.jit(vice.make_reward(networks, config))
+    auc = float(vice.roc_auc(*(score(state.params, {"pixels": x}) for x in (held_goal, held_random))))
     return {
         "steps": steps,
         "loss_first_10": np.mean(losses[:10]),

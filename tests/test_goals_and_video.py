@@ -101,3 +101,52 @@ def test_corrupt_example_file_is_refused(tmp_path):
     path.write_bytes(b"not a zip")
     with pytest.raises(GoalImageError, match="not a readable .npz"):
         goals.load_examples(path, "valve")
+
+
+@pytest.mark.parametrize("task_name", ["valve", "beads", "free_object"])
+def test_measures_are_measures_toward_the_goal_and_reset_goals_succeed(task_name):
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+
+    task = envs.TASKS[task_name]
+    assert task.reset_goals.ndim == 2 and task.reset_goals.shape[1] == task.object_state_size
+    qpos = jax.vmap(task.object_qpos)(jnp.asarray(np.concatenate([task.eval_starts, task.reset_goals])))
+    at_goal = jax.vmap(task.measures)(qpos)
+    toward_goal = jax.vmap(task.measures_toward, in_axes=(0, None))(qpos, task.goal)
+    assert at_goal.keys() == toward_goal.keys()
+    for name in at_goal:
+        np.testing.assert_array_equal(at_goal[name], toward_goal[name], err_msg=name)
+    for reset_goal in task.reset_goals:
+        at_reset = task.measures_toward(task.object_qpos(jnp.asarray(reset_goal)), reset_goal)
+        assert bool(at_reset["success"]) and float(at_reset["eval_measure"]) < 1e-5
+        assert not bool(task.measures(task.object_qpos(jnp.asarray(reset_goal)))["success"])
+
+
+def test_valve_examples_toward_the_reset_goal():
+    import jax
+
+    from envs import goals, valve
+
+    reset_goal = valve.TASK.reset_goals[0]
+    np.testing.assert_allclose(reset_goal, [np.pi / 2])
+    batch = goals.make_goal_examples("valve", jax.random.key(0), 8, reset_goal, physics="c", image_size=16,
+                                     supersample=1)
+    assert batch["pixels"].shape == (8, 16, 16, 3)
+    angle = np.arctan2(batch["state_obs"][:, -1], batch["state_obs"][:, -2])
+    assert np.all(np.abs(angle - np.pi / 2) < 0.15)
+
+
+def test_bead_examples_toward_the_middle():
+    import jax
+
+    import envs
+    from envs import dclaw, goals
+
+    env = envs.load("beads", physics="c", image_size=None)
+    states = goals.goal_states(env, jax.random.key(0), 8, goal=env.task.reset_goals[0])
+    offsets = np.asarray(states.physics.qpos[:, dclaw.NUM_JOINTS :])
+    assert np.all(np.abs(offsets) < 0.015)
+    with pytest.raises(ValueError, match="object state of shape \\(4,\\)"):
+        goals.goal_states(env, jax.random.key(0), 8, goal=np.zeros(3))
