@@ -219,9 +219,7 @@ def main() -> None:
     parser.add_argument("--vae-steps", type=int, default=3000)
     parser.add_argument("--vae-batch", type=int, default=256)
     parser.add_argument("--vae-lr", type=float, default=1e-4)
-    parser.add_argument(
-        "--vae-latent", type=int, default=16, help="the authors: 16 fixed valve, 32 free object"
-    )
+    parser.add_argument("--vae-latent", type=int, default=16, help="the authors: 16 fixed valve, 32 free object")
     parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)

@@ -95,9 +95,7 @@ def make_train(
             batch = replay.sample(buffer, key_sample, config.sac.batch_size)
             return update(sac_state, batch, batch["reward"], key_sac)
 
-        sac_state, metrics = jax.lax.scan(
-            gradient_step, sac_state, jax.random.split(key_update, updates_per_episode)
-        )
+        sac_state, metrics = jax.lax.scan(gradient_step, sac_state, jax.random.split(key_update, updates_per_episode))
         _, _, final_distance = rollout(sac_state, key_eval, explore=None)
         return (sac_state, buffer), {
             "eval/final_distance": jnp.mean(final_distance),

@@ -89,7 +89,10 @@ class IterationConfig:
         return methods.get(self.method)
 
 
-def default_learner(task: str, base: Config = Config()) -> Config:
+PAPER_LEARNER = Config()
+
+
+def default_learner(task: str, base: Config = PAPER_LEARNER) -> Config:
     """The paper's learners with the authors' VAE size for `task`."""
     latent_dim, beta = VAE_SIZES[task]
     return dataclasses.replace(base, vae=dataclasses.replace(base.vae, latent_dim=latent_dim, beta=beta))
@@ -138,6 +141,7 @@ class Iteration(NamedTuple):
     env: envs.Env
     networks: ts.Networks
     replay: Replay
+    observe: Callable[[envs.State, Any], dict]
     init: Callable[[jax.Array, Any], RunState]
     cycle: Callable[[RunState, GoalExamples], tuple[RunState, dict]]
     env_steps_per_cycle: int
@@ -188,7 +192,7 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
 
     example_env = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(0), E))
     example_vae = (
-        jax.eval_shape(vae.init, networks.vae, jax.random.key(0)) if method.encoder == "vae" else None
+        jax.eval_shape(lambda key: vae.init(networks.vae, key), jax.random.key(0)) if method.encoder == "vae" else None
     )
     one_obs = jax.eval_shape(observe, example_env, example_vae)
     one_transition = jax.eval_shape(transition, example_env, jnp.zeros((E, env.action_size)))
@@ -296,7 +300,7 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
             examples = goals.forward if role.goal == "task" else goals.second
             key_goal, key_negative, key_update = jax.random.split(step_key, 3)
             pick = jax.random.randint(key_goal, (batch,), 0, jax.tree.leaves(examples)[0].shape[0])
-            positives = jax.tree.map(lambda x: x[pick], examples)
+            positives = jax.tree.map(lambda x, pick=pick: x[pick], examples)
             negatives = replay.sample(replay_of(train, name), key_negative, batch)["obs"]
             policy = getattr(train, name)
             classifier, step_metrics = vice_update(policy.vice, positives, negatives, key_update)
@@ -329,8 +333,12 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
         compiled_step = {
             name: jax.jit(seeds(lambda r, name=name: env_step(r, name)), donate_argnums=0) for name, _ in roles
         }
-        compiled_begin = {name: jax.jit(seeds(lambda r, name=name: begin_turn(r, name)), donate_argnums=0) for name, _ in roles}
-        compiled_end = {name: jax.jit(seeds(lambda r, name=name: end_turn(r, name)), donate_argnums=0) for name, _ in roles}
+        compiled_begin = {
+            name: jax.jit(seeds(lambda r, name=name: begin_turn(r, name)), donate_argnums=0) for name, _ in roles
+        }
+        compiled_end = {
+            name: jax.jit(seeds(lambda r, name=name: end_turn(r, name)), donate_argnums=0) for name, _ in roles
+        }
         compiled_vice = jax.jit(seeds(vice_step, in_axes=(0, None)), donate_argnums=0)
         stacked_mean = jax.jit(lambda ms: jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), axis=0), *ms))
 
@@ -358,11 +366,45 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
         env=env,
         networks=networks,
         replay=replay,
+        observe=observe,
         init=jax.jit(seeds(init)),
         cycle=cycle,
         env_steps_per_cycle=H * E * len(roles),
         program=program,
     )
+
+
+def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, jax.Array], dict]:
+    """`evaluate(states, key) -> {"eval/measure", "eval/success"}`, each [seeds, starts]: the task
+    policy's mean action for H steps from every evaluation start of the task (the authors' protocol:
+    deterministic rollouts as long as a training turn), measured at the last step.
+
+    It runs on env copies of its own and never touches the training state's key, so turning
+    evaluation on or off changes no training number.
+    """
+    config = iteration.config
+    starts = jnp.asarray(iteration.env.eval_starts)
+    env = envs.load(
+        config.task,
+        physics=config.physics,
+        num_envs=num_seeds * starts.shape[0],
+        image_size=iteration.env.config.image_size,
+    )
+
+    def rollout(train: ts.TrainState, key: jax.Array) -> dict:
+        def step(env_state, _):
+            obs = iteration.observe(env_state, train.vae)
+            action = sac.act(iteration.networks.sac, train.forward.sac, obs, key, deterministic=True)
+            return jax.vmap(env.step)(env_state, action), None
+
+        first = jax.vmap(env.reset_to)(jax.random.split(key, starts.shape[0]), starts)
+        final, _ = jax.lax.scan(step, first, None, length=config.turn_length)
+        return {
+            "eval/measure": final.metrics["eval_measure"],
+            "eval/success": final.metrics["success"].astype(jnp.float32),
+        }
+
+    return jax.jit(lambda states, key: jax.vmap(rollout, in_axes=(0, None))(states.train, key))
 
 
 def goal_observations(method: methods.Method, examples: dict[str, np.ndarray]) -> dict:

@@ -100,7 +100,9 @@ _MAIN = (
         second=PolicyRole("vice", rnd=False, goal="reset"),
         encoder="vae",
     ),
-    Method("sac_true", "the oracle: SAC from pixels with the ground-truth reward, reset-free", PolicyRole("true", False)),
+    Method(
+        "sac_true", "the oracle: SAC from pixels with the ground-truth reward, reset-free", PolicyRole("true", False)
+    ),
 )
 
 

@@ -164,10 +164,11 @@ def make_policy_update(
     """`update(policy_state, key, vae_params=None, replay_state=None) -> (policy_state, metrics)`:
     Algorithm 1's per-env-step update of one policy.
 
-    Samples a batch from the policy's own replay (or from `replay_state`, a buffer it shares); computes the reward on the batch's current
-    observations s_t with the current classifier (as the authors' code does, rather than storing
-    it); takes one RND predictor step on the same batch; updates both running scales; takes one
-    SAC step. The VICE classifier is trained separately (`vice.make_update`, n_VICE per epoch).
+    Samples a batch from the policy's own replay (or from `replay_state`, a buffer it shares);
+    computes the reward on the batch's current observations s_t with the current classifier (as
+    the authors' code does, rather than storing it); takes one RND predictor step on the same
+    batch; updates both running scales; takes one SAC step. The VICE classifier is trained
+    separately (`vice.make_update`, n_VICE per cycle).
     With `vae_params`, the replay holds images and SAC sees their frozen latents
     (`config.SACConfig.obs = latent_obs_spec(...)`); VICE and RND still see the images.
     """

@@ -154,8 +154,7 @@ def test_angles_wrap_into_zero_pi():
     env = envs.load("valve", physics="c", image_size=None)
     measure = jax.vmap(lambda a: env.task.measures(a[None])["eval_measure"])
     angles = jnp.array([-jnp.pi / 2 + 2 * jnp.pi, -jnp.pi / 2 - 4 * jnp.pi, jnp.pi / 2, 7.0])
-    np.testing.assert_allclose(measure(angles), [0, 0, np.pi, abs(np.angle(np.exp(1j * (7 + np.pi / 2))))],
-                               atol=1e-5)
+    np.testing.assert_allclose(measure(angles), [0, 0, np.pi, abs(np.angle(np.exp(1j * (7 + np.pi / 2))))], atol=1e-5)
 
 
 def test_bead_start_distribution_is_valid():

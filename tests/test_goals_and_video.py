@@ -28,12 +28,15 @@ def test_goal_photos_are_cropped_resized_and_stacked(goal_folder):
     assert np.all(load_goal_images(goal_folder, size=16)[-1] == 128)
 
 
-@pytest.mark.parametrize("name, write", [
-    ("broken.png", lambda path: path.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)),
-    ("notes.txt", lambda path: path.write_text("not an image")),
-    ("grey.png", lambda path: Image.fromarray(_photo(40, 40)[..., 0]).save(path)),
-    ("alpha.png", lambda path: Image.fromarray(np.dstack([_photo(40, 40)] * 2)[..., :4]).save(path)),
-])
+@pytest.mark.parametrize(
+    "name, write",
+    [
+        ("broken.png", lambda path: path.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)),
+        ("notes.txt", lambda path: path.write_text("not an image")),
+        ("grey.png", lambda path: Image.fromarray(_photo(40, 40)[..., 0]).save(path)),
+        ("alpha.png", lambda path: Image.fromarray(np.dstack([_photo(40, 40)] * 2)[..., :4]).save(path)),
+    ],
+)
 def test_a_bad_file_gives_one_error_naming_it(goal_folder, name, write):
     write(goal_folder / name)
     with pytest.raises(GoalImageError, match=name) as error:
@@ -131,8 +134,9 @@ def test_valve_examples_toward_the_reset_goal():
 
     reset_goal = valve.TASK.reset_goals[0]
     np.testing.assert_allclose(reset_goal, [np.pi / 2])
-    batch = goals.make_goal_examples("valve", jax.random.key(0), 8, reset_goal, physics="c", image_size=16,
-                                     supersample=1)
+    batch = goals.make_goal_examples(
+        "valve", jax.random.key(0), 8, reset_goal, physics="c", image_size=16, supersample=1
+    )
     assert batch["pixels"].shape == (8, 16, 16, 3)
     angle = np.arctan2(batch["state_obs"][:, -1], batch["state_obs"][:, -2])
     assert np.all(np.abs(angle - np.pi / 2) < 0.15)

@@ -37,6 +37,4 @@ def test_observation_mismatch_is_one_clear_trace_time_error():
     del obs["last_action"]
     with pytest.raises(ValueError, match="observation does not match") as error:
         jax.jit(lambda s, o: sac.act(networks, s, o, jax.random.key(0)))(state, obs)
-    assert "missing key 'last_action'" in str(error.value) and "'pixels' has shape (2, 32, 32, 3)" in str(
-        error.value
-    )
+    assert "missing key 'last_action'" in str(error.value) and "'pixels' has shape (2, 32, 32, 3)" in str(error.value)

@@ -98,8 +98,7 @@ def test_camera_frames_what_mujoco_free_camera_frames():
     free_camera.distance = DCLAW_LIKE_CAMERA.distance
     free_camera.azimuth, free_camera.elevation = DCLAW_LIKE_CAMERA.azimuth, DCLAW_LIKE_CAMERA.elevation
     scene = mujoco.MjvScene(mj_model, maxgeom=100)
-    mujoco.mjv_updateScene(mj_model, mj_data, mujoco.MjvOption(), None, free_camera,
-                           mujoco.mjtCatBit.mjCAT_ALL, scene)
+    mujoco.mjv_updateScene(mj_model, mj_data, mujoco.MjvOption(), None, free_camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
     eyes = scene.camera
     position, forward, up, _ = DCLAW_LIKE_CAMERA.frame()
     np.testing.assert_allclose(position, (np.array(eyes[0].pos) + np.array(eyes[1].pos)) / 2, atol=1e-6)
@@ -110,8 +109,7 @@ def test_camera_frames_what_mujoco_free_camera_frames():
 
 def test_central_rays_agree_with_mj_ray_on_a_sample():
     mj_model = dclaw_like_scene()
-    report = mj_ray_agreement(mj_model, DCLAW_LIKE_CAMERA, lambda rng: random_qpos(rng, mj_model),
-                              n_states=8, size=16)
+    report = mj_ray_agreement(mj_model, DCLAW_LIKE_CAMERA, lambda rng: random_qpos(rng, mj_model), n_states=8, size=16)
     assert report["id_agreement"] >= 0.995, report
     assert report["distance_max_abs_error_m"] <= 1e-5, report
 
@@ -124,7 +122,8 @@ def test_depth_and_ids_report_misses():
 
 def test_visible_geom_of_unsupported_type_is_refused_by_name():
     mj_model = mujoco.MjModel.from_xml_string(
-        '<mujoco><worldbody><geom name="can" type="cylinder" size="0.1 0.1"/></worldbody></mujoco>')
+        '<mujoco><worldbody><geom name="can" type="cylinder" size="0.1 0.1"/></worldbody></mujoco>'
+    )
     with pytest.raises(ValueError, match="can"):
         make_renderer(mj_model, FRONT_CAMERA)
 
@@ -132,7 +131,14 @@ def test_visible_geom_of_unsupported_type_is_refused_by_name():
 def test_throughput_benchmark_runs_a_tiny_table():
     from benchmarks.render_throughput import run, table
 
-    report = run("envs.render_check:dclaw_like", batches=(2,), sizes=(8,), supersamples=(1,),
-                 max_rays_per_chunk=64, min_seconds=0.0, with_opengl=False)
+    report = run(
+        "envs.render_check:dclaw_like",
+        batches=(2,),
+        sizes=(8,),
+        supersamples=(1,),
+        max_rays_per_chunk=64,
+        min_seconds=0.0,
+        with_opengl=False,
+    )
     assert {r["method"] for r in report["rows"]} == {"jax_raycast", "mjx_ray"}
     assert "| 8 | 1 | 2 |" in table(report)

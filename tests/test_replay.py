@@ -43,9 +43,7 @@ def test_wrap_around_and_dtypes(replay):
     # Slots 0 and 1 now hold segments 4 and 5, slots 2 and 3 segments 2 and 3.
     firsts = state.observations["pixels"][:, 0, 0, 0, 0, 0]
     np.testing.assert_array_equal(firsts, [40, 50, 20, 30])
-    assert (
-        state.observations["pixels"].dtype == jnp.uint8 and state.transitions["action"].dtype == jnp.float32
-    )
+    assert state.observations["pixels"].dtype == jnp.uint8 and state.transitions["action"].dtype == jnp.float32
     assert int(replay.size(state)) == replay.capacity
 
 

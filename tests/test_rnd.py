@@ -28,17 +28,11 @@ def test_target_is_redrawn_from_normal_and_stays_frozen():
     state = jax.jit(lambda key: rnd.init(networks, config, key))(jax.random.key(0))
     values = np.concatenate([np.ravel(x) for x in jax.tree.leaves(state.target_params)])
     assert abs(values.mean()) < 0.01 and abs(values.std() - 0.1) < 0.005
-    biases = [
-        x for path, x in jax.tree_util.tree_leaves_with_path(state.target_params) if "bias" in str(path)
-    ]
+    biases = [x for path, x in jax.tree_util.tree_leaves_with_path(state.target_params) if "bias" in str(path)]
     assert all(float(jnp.abs(b).max()) > 0 for b in biases)  # biases are redrawn too
-    new_state, _, _ = jax.jit(rnd.make_update(networks, config))(
-        state, observations(jax.random.key(1), 8, (-1, 1))
-    )
+    new_state, _, _ = jax.jit(rnd.make_update(networks, config))(state, observations(jax.random.key(1), 8, (-1, 1)))
     assert all(jax.tree.leaves(jax.tree.map(jnp.array_equal, state.target_params, new_state.target_params)))
-    assert not all(
-        jax.tree.leaves(jax.tree.map(jnp.array_equal, state.predictor_params, new_state.predictor_params))
-    )
+    assert not all(jax.tree.leaves(jax.tree.map(jnp.array_equal, state.predictor_params, new_state.predictor_params)))
 
 
 @JIT_OR_NOT
@@ -47,9 +41,7 @@ def test_loss_matches_hand_computation(transform):
     state = rnd.init(networks, CONFIG, jax.random.key(0))
     obs = observations(jax.random.key(1), 5, (-1, 1))
     loss, error = transform(rnd.make_losses(networks))(state.predictor_params, state.target_params, obs)
-    difference = networks.net.apply(state.predictor_params, obs) - networks.net.apply(
-        state.target_params, obs
-    )
+    difference = networks.net.apply(state.predictor_params, obs) - networks.net.apply(state.target_params, obs)
     np.testing.assert_allclose(error, np.mean(np.square(difference), axis=1), rtol=1e-5)
     np.testing.assert_allclose(loss, np.mean(np.square(difference)), rtol=1e-5)
 

@@ -69,9 +69,7 @@ def test_critic_and_actor_losses_match_hand_computation(setup, transform):
     np.testing.assert_allclose(loss, 0.5 * np.sum(np.mean((q - target) ** 2, axis=1)), rtol=1e-5)
     np.testing.assert_allclose(features, batch["obs"]["state"], rtol=1e-6)  # state obs: identity encoder
 
-    actor_loss, log_prob = transform(losses.actor)(
-        state.actor_params, state.critic_params, alpha, features, key
-    )
+    actor_loss, log_prob = transform(losses.actor)(state.actor_params, state.critic_params, alpha, features, key)
     mean, log_std = networks.actor.apply(state.actor_params, features)
     u = mean + np.exp(log_std) * jax.random.normal(key, mean.shape)
     q = networks.critic.apply(state.critic_params, features, np.tanh(u), method=Critic.q_from_features)

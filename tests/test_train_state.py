@@ -8,11 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from r3l_jax import counters, sac, vae
+from r3l_jax import counters, rnd, sac, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
 from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
+from r3l_jax.running_stats import RunningScale
 
 CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
 
@@ -64,12 +65,8 @@ def test_save_restore_gives_identical_actions(built, tmp_path):
     obs["pixels"] = jax.random.randint(jax.random.key(1), obs["pixels"].shape, 0, 256).astype(jnp.uint8)
     # Move the parameters away from their initial values first, so restore cannot hide behind init.
     batch = {"obs": obs, "action": jnp.zeros((4, 9)), "next_obs": obs}
-    sac_state, _ = ts.make_updates(networks, CONFIG).sac(
-        state.forward.sac, batch, jnp.ones(4), jax.random.key(2)
-    )
-    state = state.replace(
-        forward=state.forward.replace(sac=sac_state), env_steps=counters.add(state.env_steps, 7)
-    )
+    sac_state, _ = ts.make_updates(networks, CONFIG).sac(state.forward.sac, batch, jnp.ones(4), jax.random.key(2))
+    state = state.replace(forward=state.forward.replace(sac=sac_state), env_steps=counters.add(state.env_steps, 7))
     ts.save(str(tmp_path / "checkpoint"), state)
     restored = ts.restore(str(tmp_path / "checkpoint"), make(jax.random.key(9)))
     act = jax.jit(
@@ -77,9 +74,7 @@ def test_save_restore_gives_identical_actions(built, tmp_path):
         static_argnums=1,
     )
     for deterministic in (True, False):
-        np.testing.assert_array_equal(
-            act(state.forward.sac, deterministic), act(restored.forward.sac, deterministic)
-        )
+        np.testing.assert_array_equal(act(state.forward.sac, deterministic), act(restored.forward.sac, deterministic))
     assert counters.to_int(restored.env_steps) == 7
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), state, restored))
 
@@ -99,18 +94,37 @@ def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
     forward = state.forward.replace(
         replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))})
     )
-    update = jax.jit(
-        ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
-    )
+    update = jax.jit(ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0)))
     new_forward, metrics = update(forward, jax.random.key(3), state.vae.params)
     for name in ("reward/extrinsic", "reward/rnd", "rnd/loss", "sac/critic_loss", "replay/nonfinite"):
         assert name in metrics and bool(jnp.isfinite(metrics[name]))
     assert new_forward.rnd_reward_scale.scale != forward.rnd_reward_scale.scale
     assert new_forward.extrinsic_reward_scale.scale != forward.extrinsic_reward_scale.scale
-    assert not jax.tree.all(
-        jax.tree.map(jnp.array_equal, forward.sac.actor_params, new_forward.sac.actor_params)
-    )
+    assert not jax.tree.all(jax.tree.map(jnp.array_equal, forward.sac.actor_params, new_forward.sac.actor_params))
     np.testing.assert_array_equal(
         new_forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
         forward.vice.params["params"]["MLP_0"]["Dense_0"]["kernel"],
     )
+
+
+def test_reward_composition_matches_a_hand_computation(built):
+    """r = c_ext * logit / s_ext + c_rnd * e(s) / s_RND on the batch's s_t, with the scales from before."""
+    networks, replay, make = built
+    state = make(jax.random.key(0))
+    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    forward = state.forward.replace(
+        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))}),
+        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)),
+        rnd_reward_scale=RunningScale(jnp.float32(4.0)),
+    )
+    weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
+    key = jax.random.key(3)
+    _, metrics = ts.make_policy_update(networks, CONFIG, replay, weights)(forward, key)
+
+    batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size)
+    logits = vice.make_reward(networks.vice, CONFIG)(forward.vice.params, batch["obs"])
+    error = rnd.make_error(networks.rnd)(forward.rnd.predictor_params, forward.rnd.target_params, batch["obs"])
+    np.testing.assert_allclose(metrics["reward/extrinsic"], np.mean(logits / 2.0), rtol=1e-5)
+    np.testing.assert_allclose(metrics["reward/rnd"], np.mean(error / 4.0), rtol=1e-5)
+    np.testing.assert_allclose(metrics["reward/total"], np.mean(0.5 * logits / 2.0 + 3.0 * error / 4.0), rtol=1e-5)

@@ -27,9 +27,7 @@ def test_kl_and_likelihoods_by_hand():
     got = vae.gaussian_kl(jnp.array([[1.0, 0.0]]), jnp.array([[0.0, np.log(2.0)]]))
     np.testing.assert_allclose(got, [0.5 + 0.5 * (1 - np.log(2))], rtol=1e-6)
     logits, pixels = jnp.zeros((1, 1, 1, 2)), jnp.array([[[[0, 255]]]], jnp.uint8)
-    np.testing.assert_allclose(
-        vae.reconstruction_nll(logits, pixels, "bernoulli", 0.1), [2 * np.log(2)], rtol=1e-6
-    )
+    np.testing.assert_allclose(vae.reconstruction_nll(logits, pixels, "bernoulli", 0.1), [2 * np.log(2)], rtol=1e-6)
     gaussian = 2 * (0.5 * (0.5 / 0.1) ** 2 + np.log(0.1) + 0.5 * np.log(2 * np.pi))
     np.testing.assert_allclose(vae.reconstruction_nll(logits, pixels, "gaussian", 0.1), [gaussian], rtol=1e-5)
 
@@ -51,9 +49,7 @@ def test_loss_matches_hand_computation(setup, transform):
 
 
 def test_pretraining_lowers_the_loss_and_encoding_is_frozen():
-    config = dataclasses.replace(
-        CONFIG, vae=dataclasses.replace(CONFIG.vae, learning_rate=3e-3, batch_size=32)
-    )
+    config = dataclasses.replace(CONFIG, vae=dataclasses.replace(CONFIG.vae, learning_rate=3e-3, batch_size=32))
     networks = vae.make_networks(config)  # the optimizer, and so its learning rate, lives here
     state = vae.init(networks, jax.random.key(0))
     images, _ = clock_hand_images(jax.random.key(3), 256, 16)

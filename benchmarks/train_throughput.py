@@ -1,0 +1,160 @@
+"""Env steps/s and gradient steps/s of the whole R3L iteration, one program against a Python loop.
+
+    python -m benchmarks.train_throughput [--seeds 1 10] [--method r3l] [--profile paper] [--cycles 3]
+                                          [--out train_throughput.json]
+
+Columns, measured side by side in one run on the same machine:
+  cycle  one jitted program per alternation cycle (lax.scan over the H steps of each turn)
+  step   the same pure functions, one jitted program per env step driven from Python: the
+         structure of the authors' softlearning loop (sample a step, then train, in Python)
+and, to say where the time goes, the parts of one env step at the same batch: the physics alone,
+the render alone and one update of the task policy (all seeds vmapped).
+The VAE is freshly initialised rather than pretrained: throughput does not depend on its weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from experiments.profiles import PROFILES, make_run_config
+from r3l_jax import counters, vae
+from r3l_jax import iteration as it
+from r3l_jax import train_state as ts
+
+
+def _seconds_per_call(run, calls: int) -> float:
+    run()
+    start = time.perf_counter()
+    for _ in range(calls):
+        run()
+    return (time.perf_counter() - start) / calls
+
+
+def _start(config: it.IterationConfig, seeds: int, program: str):
+    iteration = it.make_iteration(dataclasses.replace(config, program=program), seeds)
+    vae_state = None
+    if config.method_spec.encoder == "vae":
+        one = vae.init(iteration.networks.vae, jax.random.key(1))
+        vae_state = jax.tree.map(lambda x: jnp.stack([x] * seeds), one)
+    state = iteration.init(jax.random.split(jax.random.key(0), seeds), vae_state)
+    image = config.image_size
+    goals = it.GoalExamples(
+        {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}, {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}
+    )
+    return iteration, state, goals
+
+
+def time_iteration(config: it.IterationConfig, seeds: int, program: str, cycles: int) -> dict:
+    iteration, state, goals = _start(config, seeds, program)
+    holder = {"state": state}
+
+    def run():
+        holder["state"], metrics = iteration.cycle(holder["state"], goals)
+        jax.block_until_ready(metrics)
+
+    start = time.perf_counter()
+    run()  # compiles, and fills the replay with a first turn so later cycles all update
+    first = time.perf_counter() - start
+    seconds = _seconds_per_call(run, cycles)
+    grad_before = counters.to_int(jax.tree.map(lambda x: x[0], holder["state"].train.grad_steps))
+    run()
+    grads_per_cycle = counters.to_int(jax.tree.map(lambda x: x[0], holder["state"].train.grad_steps)) - grad_before
+    steps = iteration.env_steps_per_cycle
+    return {
+        "program": program,
+        "seeds": seeds,
+        "first_cycle_s": first,
+        "seconds_per_cycle": seconds,
+        "env_steps_per_s_per_seed": steps / seconds,
+        "grad_steps_per_s_per_seed": grads_per_cycle / seconds,
+    }
+
+
+def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
+    """Seconds of one batched env step's parts: physics, render, one task-policy update."""
+    iteration, state, _ = _start(config, seeds, "cycle")
+    batch = seeds * config.num_envs
+    env = iteration.env
+    no_pixels = envs.load(config.task, physics=config.physics, num_envs=batch, image_size=None)
+    flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), state.env)
+    bare = jax.vmap(no_pixels.reset)(jax.random.split(jax.random.key(1), batch))
+    actions = jnp.zeros((batch, env.action_size))
+    physics_only = jax.jit(jax.vmap(no_pixels.step))
+    render = jax.jit(jax.vmap(env.render))
+    role = config.method_spec.forward
+    update = ts.make_policy_update(
+        iteration.networks,
+        iteration.learner,
+        iteration.replay,
+        ts.RewardWeights(role.extrinsic_weight, role.rnd_weight),
+    )
+    policy_step = jax.jit(jax.vmap(lambda p, k: update(p, k)[0]))
+    keys = jax.random.split(jax.random.key(2), seeds)
+    return {
+        "physics_s": _seconds_per_call(lambda: jax.block_until_ready(physics_only(bare, actions)), calls),
+        "render_s": _seconds_per_call(lambda: jax.block_until_ready(render(flat.physics.qpos)), calls),
+        "update_s": _seconds_per_call(lambda: jax.block_until_ready(policy_step(state.train.forward, keys)), calls),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="valve")
+    parser.add_argument("--method", default="r3l")
+    parser.add_argument("--profile", default="paper", choices=PROFILES)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 10])
+    parser.add_argument("--programs", nargs="+", default=["cycle", "step"], choices=["cycle", "step"])
+    parser.add_argument("--cycles", type=int, default=3, help="timed cycles per cell")
+    parser.add_argument("--replay-capacity", type=int, default=20_000, help="small: throughput does not depend on it")
+    parser.add_argument("--out")
+    args = parser.parse_args()
+    if min(args.seeds) < 1 or args.cycles < 1:
+        parser.error("--seeds and --cycles must be >= 1")
+    config = make_run_config(args.profile, args.task, args.method).iteration
+    config = dataclasses.replace(config, replay_capacity=args.replay_capacity)
+    report = {
+        "device": str(jax.devices()[0].device_kind),
+        "backend": jax.default_backend(),
+        "task": args.task,
+        "method": args.method,
+        "profile": args.profile,
+        "rows": [],
+    }
+    print(f"{report['device']} ({report['backend']}), {args.method} on {args.task}, profile {args.profile}")
+    print(f"{'seeds':>5} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18} {'first cycle s':>14}")
+    for seeds in args.seeds:
+        for program in args.programs:
+            row = time_iteration(config, seeds, program, args.cycles)
+            report["rows"].append(row)
+            print(
+                f"{seeds:>5} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
+                f"{row['grad_steps_per_s_per_seed']:>18,.1f} {row['first_cycle_s']:>14.1f}",
+                flush=True,
+            )
+        parts = time_parts(config, seeds, calls=5)
+        report["rows"].append({"seeds": seeds, "parts": parts})
+        print(
+            f"{seeds:>5} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, render "
+            f"{1e3 * parts['render_s']:.2f} ms, task-policy update {1e3 * parts['update_s']:.2f} ms",
+            flush=True,
+        )
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(report, f, indent=2)
+    rows = [r for r in report["rows"] if "program" in r]
+    for seeds in args.seeds:
+        by = {r["program"]: r for r in rows if r["seeds"] == seeds}
+        if {"cycle", "step"} <= set(by):
+            ratio = by["cycle"]["env_steps_per_s_per_seed"] / by["step"]["env_steps_per_s_per_seed"]
+            print(f"{seeds} seed(s): one program is {ratio:.2f}x the Python-driven loop")
+
+
+if __name__ == "__main__":
+    main()

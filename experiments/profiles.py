@@ -1,0 +1,83 @@
+"""What a run is: the iteration's settings plus its length, evaluation and checkpoint cadence.
+
+Profiles:
+- `paper`: the paper's hyper-parameters (Appendix B, bold values) and the authors' H, replay and
+  VAE sizes; meant for an accelerator.
+- `cpu`: smaller networks and batches and a short run, so a 2-core CPU finishes in hours; every
+  change from `paper` is in `_CPU_LEARNER` and `_STEPS`.
+- `smoke`: toy sizes that run in seconds, for tests; never for results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from r3l_jax.config import Config, tiny
+from r3l_jax.iteration import IterationConfig, default_learner
+
+PROFILES = ("paper", "cpu", "smoke")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    iteration: IterationConfig
+    env_steps: int  # per seed, all policies' steps together
+    eval_every: int  # env steps per seed between evaluations
+    checkpoint_every: int  # cycles between checkpoints (and one at the end)
+    goal_examples: int = 200  # per classifier (the authors' example script: 200 for training)
+    vae_images: int = 20_000  # random-state images for the VAE (Appendix B: "sampled random states")
+    vae_steps: int = 20_000
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("env_steps", "eval_every", "checkpoint_every", "goal_examples", "vae_images", "vae_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+# Env steps per seed of a `paper` run. The authors' configs allowed up to 4 M (facts section 4.10);
+# their actual run lengths are not published.
+_STEPS = {
+    "paper": {"valve": 1_000_000, "beads": 1_000_000, "free_object": 2_000_000},
+    "cpu": {"valve": 20_000, "beads": 20_000, "free_object": 40_000},
+}
+
+
+def _cpu_learner(task: str) -> Config:
+    base = default_learner(task)
+    return dataclasses.replace(
+        base,
+        sac=dataclasses.replace(base.sac, conv_filters=(32, 32, 32), hidden=(256, 256), batch_size=128),
+        vice=dataclasses.replace(base.vice, conv_filters=(32, 32, 32), hidden=(256,), batch_size=64),
+        rnd=dataclasses.replace(base.rnd, conv_filters=(16, 32, 32), hidden=(256,), embedding_dim=128, batch_size=128),
+        vae=dataclasses.replace(base.vae, conv_filters=(32, 32, 32), deconv_filters=(32, 32, 32), batch_size=128),
+    )
+
+
+def make_run_config(profile: str, task: str, method: str, **iteration_overrides) -> RunConfig:
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
+    if profile == "smoke":
+        iteration = IterationConfig(
+            task=task,
+            method=method,
+            learner=tiny(default_learner(task)),
+            turn_length=5,
+            image_size=16,
+            replay_capacity=200,
+            vice_steps=2,
+            **iteration_overrides,
+        )
+        return RunConfig(
+            iteration, env_steps=20, eval_every=10, checkpoint_every=1, goal_examples=8, vae_images=16, vae_steps=3
+        )
+    learner = default_learner(task) if profile == "paper" else _cpu_learner(task)
+    replay = 500_000 if profile == "paper" else 100_000
+    iteration = IterationConfig(
+        task=task, method=method, learner=learner, replay_capacity=replay, **iteration_overrides
+    )
+    steps = _STEPS[profile][task]
+    vae = (
+        {"vae_images": 20_000, "vae_steps": 20_000} if profile == "paper" else {"vae_images": 2_000, "vae_steps": 2_000}
+    )
+    return RunConfig(iteration, env_steps=steps, eval_every=max(steps // 20, 1), checkpoint_every=100, **vae)

@@ -1,0 +1,271 @@
+"""Train one (task, method) with its seeds vmapped in one program, resumably.
+
+    python -m experiments.train --task valve --method r3l --seeds 10 --out runs/x
+    python -m experiments.train ... --resume                 # continue an interrupted run
+    python -m experiments.train ... --goal-images photos/    # your own goal photos for VICE
+
+The run directory holds `config.json` (the resolved config), the cached goal examples and VAE
+images, `metrics.jsonl` / `metrics.csv` (TensorBoard events too with the `tensorboard` extra),
+`checkpoints/<env step>/` and, when the run is complete, `summary.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs import goals as goal_data
+from experiments.profiles import PROFILES, RunConfig, make_run_config
+from r3l_jax import checkpoint, counters, methods, vae
+from r3l_jax import iteration as it
+from r3l_jax.run_log import MetricsWriter, Progress
+
+CONFIG_FILE = "config.json"
+SUMMARY_FILE = "summary.json"
+
+
+class RunError(RuntimeError):
+    """A run that cannot go on; the message says why. Nothing already written is touched."""
+
+
+def run_dict(config: RunConfig, seeds: int) -> dict:
+    return {"seeds": seeds, **checkpoint.config_to_dict(config)}
+
+
+def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool) -> None:
+    stored_path = run_dir / CONFIG_FILE
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not resume:
+            raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
+        if not stored_path.exists():
+            raise RunError(f"{run_dir} is not empty and has no {CONFIG_FILE}: not a run directory")
+        differences = checkpoint.config_differences(json.loads(stored_path.read_text()), wanted)
+        if differences:
+            raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stored_path.write_text(json.dumps(wanted, indent=2))
+
+
+def cached(path: Path, make) -> dict[str, np.ndarray]:
+    """The arrays in `path`, made and saved first if the file does not exist yet."""
+    if not path.exists():
+        goal_data.save_examples(path, make())
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def goal_examples(run_dir: Path, config: RunConfig, goal_images: str | None) -> it.GoalExamples:
+    """Success examples for each classifier the method trains, cached in the run directory."""
+    c = config.iteration
+    method = c.method_spec
+    overrides = {"image_size": c.image_size, "physics": "c" if jax.default_backend() == "cpu" else c.physics}
+    key = jax.random.key(config.seed + 1_000_003)
+
+    def examples(role, name, goal):
+        if role is None or role.extrinsic != "vice":
+            return None
+        if goal_images is not None and role.goal == "task":
+            if method.observation == "state":
+                raise RunError(f"{c.method} classifies states; --goal-images gives photos, which it cannot read")
+            return {"pixels": jnp.asarray(goal_data.load_goal_images(goal_images, c.image_size))}
+        made = cached(
+            run_dir / f"{name}.npz",
+            lambda: goal_data.make_goal_examples(c.task, key, config.goal_examples, goal=goal, **overrides),
+        )
+        return it.goal_observations(method, made)
+
+    reset_goal = envs.TASKS[c.task].reset_goals[c.reset_goal]
+    return it.GoalExamples(
+        examples(method.forward, "goal_examples", None), examples(method.second, "reset_examples", reset_goal)
+    )
+
+
+def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) -> vae.VAEState:
+    """The frozen VAE every seed shares: trained on random-state images cached in the run directory."""
+    c = config.iteration
+    images = cached(
+        run_dir / "vae_images.npz",
+        lambda: goal_data.make_random_state_images(
+            c.task, jax.random.key(config.seed + 2_000_003), config.vae_images, image_size=c.image_size
+        ),
+    )
+    key_init, key_train = jax.random.split(jax.random.key(config.seed + 3_000_017))
+    state = vae.init(iteration.networks.vae, key_init)
+    state, history = vae.pretrain(
+        iteration.networks.vae, iteration.learner, state, jnp.asarray(images["pixels"]), key_train, config.vae_steps
+    )
+    loss = history["vae/loss"]
+    if not np.all(np.isfinite(loss)):
+        raise RunError(f"VAE pretraining diverged (non-finite loss at step {int(np.argmin(np.isfinite(loss)))})")
+    logging.getLogger("r3l_jax").info("VAE pretrained: loss %.1f -> %.1f", loss[0], loss[-1])
+    return state
+
+
+def nonfinite_learner(metrics: dict) -> str | None:
+    """The first learner metric flagging a non-finite value, named with the seed, or None."""
+    for name, value in metrics.items():
+        if name.endswith("nonfinite") and np.any(value):
+            return f"{name} (seed {int(np.argmax(np.asarray(value) > 0))})"
+    return None
+
+
+def seed_means(metrics: dict) -> dict:
+    record = {name: float(np.mean(value)) for name, value in metrics.items()}
+    for name in ("eval/measure", "eval/success", "forward/train/eval_measure"):
+        if name in metrics:
+            per_seed = np.asarray(metrics[name]).reshape(len(np.atleast_1d(metrics[name])), -1).mean(axis=1)
+            record.update({f"{name}/seed_{i}": float(v) for i, v in enumerate(per_seed)})
+    return record
+
+
+def train(
+    config: RunConfig, seeds: int, run_dir: Path, resume: bool, goal_images: str | None, progress: bool = True
+) -> dict:
+    wanted = run_dict(config, seeds)
+    prepare_run_dir(run_dir, wanted, resume)
+    iteration = it.make_iteration(config.iteration, seeds)
+    goals = goal_examples(run_dir, config, goal_images)
+    evaluate = it.make_evaluate(iteration, seeds)
+    seed_keys = jax.random.split(jax.random.key(config.seed), seeds)
+    uses_vae = config.iteration.method_spec.encoder == "vae"
+    start = checkpoint.latest_step(run_dir) if resume else None
+
+    def stacked(vae_state):
+        return None if vae_state is None else jax.tree.map(lambda x: jnp.stack([x] * seeds), vae_state)
+
+    if start is None:
+        states = iteration.init(seed_keys, stacked(pretrained_vae(run_dir, config, iteration) if uses_vae else None))
+        start = 0
+    else:
+        fresh_vae = (lambda: vae.init(iteration.networks.vae, jax.random.key(0))) if uses_vae else (lambda: None)
+        like = jax.eval_shape(lambda keys: iteration.init(keys, stacked(fresh_vae())), seed_keys)
+        try:
+            states, start = checkpoint.restore(run_dir, like, wanted)
+        except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
+            raise RunError(str(error)) from error
+
+    per_cycle = iteration.env_steps_per_cycle
+    eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
+    eval_key = jax.random.key(config.seed + 4_000_037)
+    cycles_done = start // per_cycle
+    total_cycles = -(-config.env_steps // per_cycle)
+    last_eval = None
+
+    def evaluation(env_steps: int) -> dict:
+        return jax.device_get(evaluate(states, jax.random.fold_in(eval_key, env_steps)))
+
+    with (
+        MetricsWriter(run_dir, resume=resume, truncate_after=start if resume else None) as writer,
+        Progress(total_cycles * per_cycle, initial=start, disable=not progress) as bar,
+    ):
+        if start == 0:
+            last_eval = evaluation(0)
+            writer.write(0, seed_means(last_eval))
+        wall = time.perf_counter()
+        for cycle in range(cycles_done, total_cycles):
+            states, metrics = iteration.cycle(states, goals)
+            metrics = jax.device_get(metrics)
+            env_steps = (cycle + 1) * per_cycle
+            broken = nonfinite_learner(metrics)
+            if broken:
+                raise RunError(
+                    f"non-finite values in {broken} during the cycle ending at env step {env_steps}; "
+                    f"the last good checkpoint ({checkpoint.latest_step(run_dir)}) is kept"
+                )
+            if env_steps % eval_every == 0 or cycle + 1 == total_cycles:
+                last_eval = evaluation(env_steps)
+                metrics.update(last_eval)
+            elapsed = time.perf_counter() - wall
+            record = seed_means(metrics) | {"time/env_steps_per_s": (env_steps - start) * seeds / elapsed}
+            writer.write(env_steps, record)
+            if (cycle + 1) % config.checkpoint_every == 0 or cycle + 1 == total_cycles:
+                checkpoint.save(run_dir, env_steps, states, wanted)
+            bar.update(per_cycle, eval=f"{np.mean(last_eval['eval/measure']):.3f}" if last_eval else "-")
+
+    final_env_steps = counters.to_int(jax.tree.map(lambda x: x[0], states.train.env_steps))
+    summary = {
+        "task": config.iteration.task,
+        "method": config.iteration.method,
+        "seeds": seeds,
+        "env_steps": final_env_steps,
+        "eval_measure": np.asarray(last_eval["eval/measure"]).tolist(),
+        "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
+    }
+    (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", required=True, choices=list(envs.TASKS))
+    parser.add_argument("--method", required=True, choices=list(methods.METHODS))
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--out", required=True, help="run directory (refused if it holds a run, unless --resume)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
+    parser.add_argument("--goal-images", help="a folder of your own goal photos (PNG/JPEG) for the task's classifier")
+    parser.add_argument("--env-steps", type=int, help="override the profile's env steps per seed")
+    parser.add_argument("--num-envs", type=int, help="environments per seed (default 1: one robot)")
+    parser.add_argument("--program", choices=("auto", "cycle", "step"), help="how the iteration is compiled")
+    parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.reset_goal is not None:
+        count = len(envs.TASKS[args.task].reset_goals)
+        if not 0 <= args.reset_goal < count:
+            parser.error(f"--reset-goal must be in [0, {count - 1}] for {args.task}, got {args.reset_goal}")
+    return args
+
+
+def resolve_profile(profile: str) -> str:
+    if profile != "auto":
+        return profile
+    return "cpu" if jax.default_backend() == "cpu" else "paper"
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    overrides = {
+        k: v
+        for k, v in (("num_envs", args.num_envs), ("program", args.program), ("reset_goal", args.reset_goal))
+        if v is not None
+    }
+    config = make_run_config(resolve_profile(args.profile), args.task, args.method, **overrides)
+    config = dataclasses.replace(config, seed=args.seed)
+    if args.env_steps is not None:
+        config = dataclasses.replace(config, env_steps=args.env_steps)
+    return config
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    args = parse_args(argv)
+    try:
+        config = config_from_args(args)
+        summary = train(config, args.seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress)
+    except (RunError, ValueError, goal_data.GoalImageError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: summary[k] for k in ("task", "method", "seeds", "env_steps")}))
+    print(
+        f"final evaluation measure (mean over starts, per seed): "
+        f"{np.round(np.mean(summary['eval_measure'], axis=1), 4).tolist()}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,13 @@
+"""Test-session settings.
+
+The suite compiles many small programs and runs each only a few times, so XLA's CPU backend is told
+to spend less effort optimising them (compile time is most of the suite's time; results stay
+within every test's tolerance, and bitwise comparisons are always made within one setting).
+Subprocesses started by tests inherit the same flags. (Optimisation level 0 is not used: with it,
+XLA:CPU produced NaN in a SAC update that is finite at every other level.)
+"""
+
+import os
+
+_FAST_COMPILE = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()

@@ -1,0 +1,123 @@
+"""The compiled R3L cycle: every method runs with finite metrics, each program compiles once, both
+program cuts agree, evaluation leaves training alone, and episodic resets happen at turn starts."""
+
+import dataclasses
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import goals as goal_data
+from r3l_jax import counters, methods, vae
+from r3l_jax import iteration as it
+from r3l_jax.config import tiny
+
+SEEDS, H = 2, 3
+
+
+def small_config(method: str, **overrides) -> it.IterationConfig:
+    return it.IterationConfig(
+        task="valve",
+        method=method,
+        learner=tiny(it.default_learner("valve")),
+        turn_length=H,
+        image_size=16,
+        replay_capacity=4 * H,
+        vice_steps=1,
+        physics="c",
+        **overrides,
+    )
+
+
+@pytest.fixture(scope="module")
+def examples():
+    return goal_data.make_goal_examples("valve", jax.random.key(0), n=4, image_size=16)
+
+
+def start(config: it.IterationConfig, examples):
+    iteration = it.make_iteration(config, SEEDS)
+    method = config.method_spec
+    vae_state = None
+    if method.encoder == "vae":
+        one = vae.init(iteration.networks.vae, jax.random.key(1))
+        vae_state = jax.tree.map(lambda x: jnp.stack([x] * SEEDS), one)
+    vice_examples = it.goal_observations(method, examples)
+    goals = it.GoalExamples(vice_examples, vice_examples if method.second and method.second.goal == "reset" else None)
+    return iteration, iteration.init(jax.random.split(jax.random.key(0), SEEDS), vae_state), goals
+
+
+def copy(tree):
+    return jax.tree.map(jnp.copy, tree)
+
+
+@pytest.mark.parametrize("name", list(methods.METHODS))
+def test_every_method_runs_with_finite_metrics(name, examples):
+    iteration, state, goals = start(small_config(name, program="cycle"), examples)
+    for _ in range(2):
+        state, metrics = iteration.cycle(state, goals)
+    for key, value in metrics.items():
+        assert np.all(np.isfinite(value)), key
+        assert np.shape(value) == (SEEDS,), key
+    two_policies = methods.get(name).second is not None
+    assert "forward/sac/critic_loss" in metrics and "forward/train/eval_measure" in metrics
+    assert ("perturb/sac/critic_loss" in metrics) == two_policies
+    assert counters.to_int(jax.tree.map(lambda x: x[0], state.train.env_steps)) == 2 * iteration.env_steps_per_cycle
+    # One buffer D (Algorithm 1) holds every turn of both policies.
+    assert np.all(np.asarray(state.train.forward.replay.num_segments) == (4 if two_policies else 2))
+    assert not two_policies or state.train.perturb.replay is None
+
+
+def test_each_program_compiles_once_and_both_cuts_agree(examples, caplog):
+    results = {}
+    for program in ("step", "cycle"):
+        config = small_config("r3l_no_vae", program=program, shared_replay=False)
+        iteration, state, goals = start(config, examples)
+        state, _ = iteration.cycle(state, goals)
+        with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+            caplog.clear()
+            for _ in range(2):
+                state, metrics = iteration.cycle(state, goals)
+            compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+        assert compiles == [], f"{program}: retraced {compiles}"
+        # The authors' layout: each policy keeps its own pool.
+        for policy in (state.train.forward, state.train.perturb):
+            assert np.all(np.asarray(policy.replay.num_segments) == 3)
+        results[program] = state
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
+        results["step"].train.forward.sac.actor_params,
+        results["cycle"].train.forward.sac.actor_params,
+    )
+
+
+def test_evaluation_changes_no_training_number(examples):
+    iteration, state, goals = start(small_config("sac_state_vice_reset_free", program="cycle"), examples)
+    evaluate = it.make_evaluate(iteration, SEEDS)
+    plain, evaluated = copy(state), copy(state)
+    for _ in range(2):
+        plain, _ = iteration.cycle(plain, goals)
+        result = evaluate(evaluated, jax.random.key(7))
+        evaluated, _ = iteration.cycle(evaluated, goals)
+    starts = len(iteration.env.eval_starts)
+    assert result["eval/measure"].shape == (SEEDS, starts) and np.all(np.isfinite(result["eval/measure"]))
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), plain, evaluated))
+
+
+def test_episodic_methods_reset_before_every_task_turn(examples):
+    for name, steps_after_two_cycles in (("sac_state_true_resets", H), ("sac_state_true_reset_free", 2 * H)):
+        iteration, state, goals = start(small_config(name, program="cycle"), examples)
+        for _ in range(2):
+            state, _ = iteration.cycle(state, goals)
+        # A fresh draw starts every turn of an episodic method, so its episode counter is H after it.
+        assert np.all(np.asarray(state.env.info["steps"]) == steps_after_two_cycles), name
+
+
+def test_bad_iteration_settings_are_named():
+    with pytest.raises(ValueError, match="unknown method 'nope'; valid methods: r3l"):
+        small_config("nope")
+    with pytest.raises(ValueError, match="unknown task"):
+        dataclasses.replace(small_config("vice"), task="cube")
+    with pytest.raises(ValueError, match="turn_length must be >= 1"):
+        it.IterationConfig(turn_length=0)

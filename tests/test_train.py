@@ -1,0 +1,120 @@
+"""`python -m experiments.train`: a run killed with SIGKILL and resumed ends bitwise equal to an
+uninterrupted one; mismatched, damaged and existing run directories are refused; bad input exits
+with one clear message."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import train
+from r3l_jax import checkpoint
+
+ARGS = ["--task", "valve", "--method", "vice_vae", "--seeds", "2", "--profile", "smoke", "--no-progress"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(out: Path, *extra: str, wait: bool = True):
+    command = [sys.executable, "-m", "experiments.train", *ARGS, "--out", str(out), *extra]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if not wait:
+        return process
+    stdout, stderr = process.communicate(timeout=600)
+    return process.returncode, stdout, stderr
+
+
+def final_state(run_dir: Path):
+    step = checkpoint.latest_step(run_dir)
+    return step, sorted((run_dir / "checkpoints" / str(step)).rglob("*"))
+
+
+def checkpoint_arrays(run_dir: Path) -> list[np.ndarray]:
+    config = train.config_from_args(train.parse_args([*ARGS, "--out", str(run_dir), "--env-steps", "40"]))
+    wanted = train.run_dict(config, 2)
+    iteration = train.it.make_iteration(config.iteration, 2)
+    one_vae = train.vae.init(iteration.networks.vae, jax.random.key(0))
+    like = jax.eval_shape(
+        lambda k: iteration.init(k, jax.tree.map(lambda x: jax.numpy.stack([x, x]), one_vae)),
+        jax.random.split(jax.random.key(0), 2),
+    )
+    state, _ = checkpoint.restore(run_dir, like, wanted)
+    return [
+        np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+        for x in jax.tree.leaves(state)
+    ]
+
+
+def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
+    whole, broken = tmp_path / "whole", tmp_path / "broken"
+    code, _, stderr = run_cli(whole, "--env-steps", "40")
+    assert code == 0, stderr
+    process = run_cli(broken, "--env-steps", "40", wait=False)
+    deadline = time.time() + 600
+    while checkpoint.latest_step(broken) is None and time.time() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    stopped_at = checkpoint.latest_step(broken)
+    assert stopped_at is not None and stopped_at < 40, "the run should be killed before it finished"
+    code, _, stderr = run_cli(broken, "--env-steps", "40", "--resume")
+    assert code == 0, stderr
+    assert checkpoint.latest_step(broken) == checkpoint.latest_step(whole) == 40
+    for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(broken), strict=True):
+        np.testing.assert_array_equal(a, b)
+    steps = [json.loads(line)["step"] for line in (broken / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)), "a resumed run must not repeat metric rows"
+
+    # The same directory with another config is refused, naming the key, and nothing is touched.
+    before = final_state(broken)
+    code, _, stderr = run_cli(broken, "--env-steps", "50", "--resume")
+    assert code == 1 and "env_steps: checkpoint 40, this run 50" in stderr
+    code, _, stderr = run_cli(broken, "--env-steps", "40")
+    assert code == 1 and "pass --resume" in stderr
+    assert final_state(broken) == before
+
+    # A damaged checkpoint is refused by name, not with a traceback.
+    (broken / "checkpoints" / "40" / "manifest.json").write_text("{not json")
+    code, _, stderr = run_cli(broken, "--env-steps", "40", "--resume")
+    assert code == 1 and stderr.startswith("error:") and "Traceback" not in stderr, stderr
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--task", "cube", "--method", "r3l", "--out", "x"], "invalid choice: 'cube'"),
+        (["--task", "valve", "--method", "nope", "--out", "x"], "invalid choice: 'nope'"),
+        (["--task", "valve", "--method", "r3l", "--seeds", "0", "--out", "x"], "--seeds must be >= 1"),
+        (["--task", "valve", "--method", "r3l", "--profile", "fast", "--out", "x"], "invalid choice: 'fast'"),
+        (["--task", "valve", "--method", "reset_controller_vae", "--reset-goal", "3", "--out", "x"], "--reset-goal"),
+    ],
+)
+def test_bad_arguments_exit_with_one_message(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        train.parse_args(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_goal_images_for_a_state_method_are_refused(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    args = [
+        "--task",
+        "valve",
+        "--method",
+        "sac_state_vice_resets",
+        "--profile",
+        "smoke",
+        "--no-progress",
+        "--out",
+        str(tmp_path / "run"),
+        "--goal-images",
+        str(photos),
+    ]
+    assert train.main(args) == 1
