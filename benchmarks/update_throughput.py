@@ -4,11 +4,15 @@ against N repeated jitted calls: XLA:CPU runs convolutions inside a rolled loop 
 
     python -m benchmarks.update_throughput --out update_throughput.json
     python -m benchmarks.update_throughput --quick --out quick.json   # a 2-core CPU in minutes
+    python -m benchmarks.update_throughput --no-scan --out conv.json --cases sac_pixels vice rnd vae
 
 Cases: SAC on pixels (conv encoder trained end to end), on the VAE's latents, on a state vector;
 one VICE, RND and VAE step; and the task policy's whole per-step update of R3L (replay sample, VICE
-reward, RND step, running scales, SAC step), with and without the frozen VAE. All numbers of one run
-come from one machine, side by side.
+reward, RND step, running scales, SAC step), with and without the frozen VAE. Every case with convs
+runs once per `--conv-impls` (`Config.conv_impl`), named e.g. `sac_pixels[lax]`, all from the same
+initial state; `--cases sac_pixels` selects each impl, `--cases sac_pixels[lax]` one. All numbers of
+one run come from one machine, side by side. The JSON is rewritten after every case, so a run cut
+short keeps what it measured.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -25,19 +30,30 @@ import jax.numpy as jnp
 
 from r3l_jax import rnd, sac, vae, vice
 from r3l_jax import train_state as ts
-from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.config import Config, ConvImpl, latent_obs_spec, pixel_obs_spec, state_obs_spec
 from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
-ROW = "{:28s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
+CONV_IMPLS: tuple[ConvImpl, ...] = ("lax", "patches", "patches_conv")
+ROW = "{:36s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
 
 
 @dataclasses.dataclass(frozen=True)
 class Case:
     name: str
-    init: Callable[[jax.Array], tuple[Any, Any]]  # key -> (state, data)
+    init: Callable[[jax.Array], tuple[Any, Any]]  # key -> (state, data), jitted
+    init_seeds: Callable[[jax.Array], tuple[Any, Any]]  # keys -> (states, data), vmapped and jitted
     step: Callable[[Any, Any, jax.Array], Any]  # (state, data, key) -> state
+
+    @property
+    def base_name(self) -> str:
+        return self.name.split("[")[0]
+
+
+def make_case(name: str, init: Callable, step: Callable) -> Case:
+    # Jitted: one compile instead of many small eager ones (inits draw many random arrays).
+    return Case(name, jax.jit(init), jax.jit(jax.vmap(init)), step)
 
 
 def random_observation(spec, key, batch):
@@ -65,10 +81,10 @@ def sac_case(name: str, config: Config) -> Case:
         }
         return sac.init(networks, config, k_state), batch
 
-    return Case(name, init, lambda state, batch, key: update(state, batch, jnp.zeros(batch_size), key)[0])
+    return make_case(name, init, lambda state, batch, key: update(state, batch, jnp.zeros(batch_size), key)[0])
 
 
-def vice_case(config: Config) -> Case:
+def vice_case(name: str, config: Config) -> Case:
     networks = vice.make_networks(config)
     update = vice.make_update(networks, config)
     n = config.vice.batch_size
@@ -78,10 +94,10 @@ def vice_case(config: Config) -> Case:
         observations = [random_observation(config.obs, k, n) for k in (k_goal, k_negative)]
         return vice.init(networks, config, k_state), observations
 
-    return Case("vice", init, lambda state, observations, key: update(state, *observations, key)[0])
+    return make_case(name, init, lambda state, observations, key: update(state, *observations, key)[0])
 
 
-def rnd_case(config: Config) -> Case:
+def rnd_case(name: str, config: Config) -> Case:
     networks = rnd.make_networks(config)
     update = rnd.make_update(networks, config)
 
@@ -91,10 +107,10 @@ def rnd_case(config: Config) -> Case:
             config.rnd_obs, k_obs, config.rnd.batch_size
         )
 
-    return Case("rnd", init, lambda state, obs, key: update(state, obs)[0])
+    return make_case(name, init, lambda state, obs, key: update(state, obs)[0])
 
 
-def vae_case(config: Config) -> Case:
+def vae_case(name: str, config: Config) -> Case:
     networks = vae.make_networks(config)
     update = vae.make_update(networks, config)
 
@@ -104,7 +120,7 @@ def vae_case(config: Config) -> Case:
             "pixels"
         ]
 
-    return Case("vae", init, lambda state, pixels, key: update(state, pixels, key)[0])
+    return make_case(name, init, lambda state, pixels, key: update(state, pixels, key)[0])
 
 
 def policy_update_case(name: str, config: Config, with_vae: bool) -> Case:
@@ -130,24 +146,47 @@ def policy_update_case(name: str, config: Config, with_vae: bool) -> Case:
             buffer = replay.add(buffer, obs, {"action": jnp.zeros((segment_length, 1, config.action_dim))})
         return state.forward.replace(replay=buffer), None if vae_state is None else vae_state.params
 
-    return Case(name, init, lambda policy, vae_params, key: update(policy, key, vae_params)[0])
+    return make_case(name, init, lambda policy, vae_params, key: update(policy, key, vae_params)[0])
 
 
-def make_cases(config: Config) -> list[Case]:
+def conv_variants(name: str, build: Callable[[str, Config], Case], config: Config, impls) -> list[Case]:
+    """`build` once per conv impl, named `name[impl]`. All start from the first one's init: the impls
+    share their parameters, so every impl starts from the same state, and the init compiles once."""
+    cases = [build(f"{name}[{impl}]", dataclasses.replace(config, conv_impl=impl)) for impl in impls]
+    return [dataclasses.replace(c, init=cases[0].init, init_seeds=cases[0].init_seeds) for c in cases]
+
+
+def make_cases(config: Config, conv_impls: tuple[ConvImpl, ...] = CONV_IMPLS) -> list[Case]:
     latent = dataclasses.replace(
         config, sac=dataclasses.replace(config.sac, obs=latent_obs_spec(config.vae.latent_dim))
     )
     state_only = dataclasses.replace(config, obs=state_obs_spec(STATE_DIM))
+
+    def policy_update(with_vae):
+        return lambda name, config: policy_update_case(name, config, with_vae)
+
     return [
-        sac_case("sac_pixels", config),
+        *conv_variants("sac_pixels", sac_case, config, conv_impls),
         sac_case("sac_latent", latent),
         sac_case("sac_state", state_only),
-        vice_case(config),
-        rnd_case(config),
-        vae_case(config),
-        policy_update_case("r3l_forward_update", latent, with_vae=True),
-        policy_update_case("r3l_no_vae_forward_update", config, with_vae=False),
+        *conv_variants("vice", vice_case, config, conv_impls),
+        *conv_variants("rnd", rnd_case, config, conv_impls),
+        *conv_variants("vae", vae_case, config, conv_impls),
+        *conv_variants("r3l_forward_update", policy_update(True), latent, conv_impls),
+        *conv_variants("r3l_no_vae_forward_update", policy_update(False), config, conv_impls),
     ]
+
+
+def select(cases: list[Case], names: list[str] | None) -> list[Case]:
+    """The cases named, by full name (`sac_pixels[lax]`) or base name (`sac_pixels`: every impl), in
+    the order named (a run cut short has the first ones)."""
+    if not names:
+        return cases
+    unknown = set(names) - {c.name for c in cases} - {c.base_name for c in cases}
+    if unknown:
+        raise SystemExit(f"unknown cases {sorted(unknown)}; known: {[c.name for c in cases]}")
+    chosen = [c for name in names for c in cases if name in (c.name, c.base_name)]
+    return list({c.name: c for c in chosen}.values())
 
 
 def chained(step):
@@ -161,17 +200,14 @@ def chained(step):
     return advance
 
 
-MIN_SECONDS = 2.0
-
-
-def time_loop(fn, carry, data, calls: int) -> tuple[float, float, Any]:
+def time_loop(fn, carry, data, calls: int, min_seconds: float) -> tuple[float, float, Any]:
     """(compile + first call seconds, seconds per call, carry): at least `calls` timed calls, and
-    more in rounds of `calls` until MIN_SECONDS have passed; blocks on results."""
+    more in rounds of `calls` until `min_seconds` have passed; blocks on results."""
     start = time.perf_counter()
     carry = jax.block_until_ready(fn(carry, data))
     first = time.perf_counter() - start
     done, start = 0, time.perf_counter()
-    while done == 0 or time.perf_counter() - start < MIN_SECONDS:
+    while done == 0 or time.perf_counter() - start < min_seconds:
         for _ in range(calls):
             carry = fn(carry, data)
         jax.block_until_ready(carry)
@@ -179,20 +215,24 @@ def time_loop(fn, carry, data, calls: int) -> tuple[float, float, Any]:
     return first, (time.perf_counter() - start) / done, carry
 
 
-def measure(case: Case, *, seeds: int, calls: int, scan_length: int) -> dict:
-    """Time one seed, `seeds` vmapped seeds, and a scan of `scan_length` updates (states donated)."""
+def measure(case: Case, *, seeds: int, calls: int, scan_length: int | None, min_seconds: float) -> dict:
+    """Time one seed, `seeds` vmapped seeds, and (unless `scan_length` is None) a scan of
+    `scan_length` updates, rolled and unrolled. States are donated."""
     advance = chained(case.step)
     key_one, key_many, key_scan = jax.random.split(jax.random.key(0), 3)
 
     state, data = case.init(key_one)
-    first, per_call, _ = time_loop(jax.jit(advance, donate_argnums=0), (state, key_one), data, calls)
+    step = jax.jit(advance, donate_argnums=0)
+    first, per_call, _ = time_loop(step, (state, key_one), data, calls, min_seconds)
     result = {"compile_s": first, "one_seed_steps_per_s": 1.0 / per_call}
 
     keys = jax.random.split(key_many, seeds)
-    states, data = jax.vmap(case.init)(keys)
+    states, data = case.init_seeds(keys)
     many = jax.jit(jax.vmap(advance), donate_argnums=0)
-    first, per_call, _ = time_loop(many, (states, keys), data, max(1, calls // 2))
+    first, per_call, _ = time_loop(many, (states, keys), data, max(1, calls // 2), min_seconds)
     result.update({f"{seeds}_seeds_compile_s": first, f"{seeds}_seeds_seed_steps_per_s": seeds / per_call})
+    if scan_length is None:
+        return result
 
     variants = (("scan", 1), ("scan_unrolled", scan_length))
     for (label, unroll), key in zip(variants, jax.random.split(key_scan, len(variants)), strict=True):
@@ -203,26 +243,55 @@ def measure(case: Case, *, seeds: int, calls: int, scan_length: int) -> dict:
             )[0]
 
         state, data = case.init(key)
-        first, per_call, _ = time_loop(jax.jit(scanned, donate_argnums=0), (state, key), data, 1)
+        first, per_call, _ = time_loop(jax.jit(scanned, donate_argnums=0), (state, key), data, 1, min_seconds)
         result.update({f"{label}_compile_s": first, f"{label}_steps_per_s": scan_length / per_call})
     result["scan_length"] = scan_length
     return result
 
 
+def write_json(path: str, summary: dict) -> None:
+    """Replace `path` whole (a run killed mid-write keeps the previous version)."""
+    with open(f"{path}.tmp", "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(f"{path}.tmp", path)
+
+
+def fmt(x: float | None) -> str:
+    if x is None:
+        return "-"
+    return f"{x:.2f}" if x < 10 else f"{x:.1f}"
+
+
+def print_versus_lax(cases: list[Case], results: dict, seeds: int) -> None:
+    """Each conv impl's throughput as a multiple of the lax impl's, 1 seed and `seeds` seeds."""
+    many = f"{seeds}_seeds_seed_steps_per_s"
+    pairs = [(c.name, f"{c.base_name}[lax]") for c in cases if c.name != c.base_name]
+    pairs = [(name, lax) for name, lax in pairs if name != lax and {name, lax} <= results.keys()]
+    if pairs:
+        print(f"\nvs the same case's [lax]: {'1 seed':>9s} {f'{seeds} seeds':>9s}")
+    for name, lax in pairs:
+        one_ratio = results[name]["one_seed_steps_per_s"] / results[lax]["one_seed_steps_per_s"]
+        print(f"{name:36s} {fmt(one_ratio):>9s} {fmt(results[name][many] / results[lax][many]):>9s}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", required=True, help="JSON file for the results")
+    parser.add_argument("--out", required=True, help="JSON file for the results (rewritten after every case)")
     parser.add_argument("--quick", action="store_true", help="few calls and a short scan (a 2-core CPU)")
     parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--cases", nargs="*", help="subset of case names (default: all)")
+    parser.add_argument("--cases", nargs="*", help="subset: full (sac_pixels[lax]) or base (sac_pixels) names")
+    parser.add_argument("--conv-impls", nargs="+", default=list(CONV_IMPLS), choices=CONV_IMPLS)
+    parser.add_argument("--no-scan", action="store_true", help="skip the scan columns (the unrolled compile is long)")
+    parser.add_argument("--min-seconds", type=float, default=1.0, help="timing of each column lasts at least this")
     args = parser.parse_args()
-    calls, scan_length = (4, 5) if args.quick else (50, 20)
+    calls, scan_length = (4, 5) if args.quick else (20, 20)
     config = Config(obs=pixel_obs_spec(32))
-    cases = [c for c in make_cases(config) if not args.cases or c.name in args.cases]
+    cases = select(make_cases(config, tuple(args.conv_impls)), args.cases)
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
-    print(f"{calls} timed calls per case; steps/s ({args.seeds} seeds: seed-steps/s in aggregate);")
-    print(f"scan: {scan_length} updates in one lax.scan, rolled and fully unrolled")
+    print(f"at least {calls} calls and {args.min_seconds} s per column; steps/s ({args.seeds} seeds: in aggregate)")
+    if not args.no_scan:
+        print(f"scan: {scan_length} updates in one lax.scan, rolled and fully unrolled")
     columns = (
         "case",
         "1 seed",
@@ -234,29 +303,38 @@ def main() -> None:
     )
     print(ROW.format(*columns))
     results = {}
-    for case in cases:
-        r = results[case.name] = measure(case, seeds=args.seeds, calls=calls, scan_length=scan_length)
-        one, many = r["one_seed_steps_per_s"], r[f"{args.seeds}_seeds_seed_steps_per_s"]
-        timings = (
-            one,
-            many,
-            many / one,
-            r["scan_steps_per_s"],
-            r["scan_unrolled_steps_per_s"],
-            r["compile_s"],
-        )
-        print(ROW.format(case.name, *(f"{x:.2f}" if x < 10 else f"{x:.1f}" for x in timings)), flush=True)
     summary = {
         "device": device.device_kind,
         "platform": device.platform,
         "jax": jax.__version__,
         "quick": args.quick,
         "calls": calls,
+        "min_seconds": args.min_seconds,
         "seeds": args.seeds,
+        "scan": not args.no_scan,
+        "conv_impls": args.conv_impls,
         "cases": results,
     }
-    with open(args.out, "w") as f:
-        json.dump(summary, f, indent=2)
+    for case in cases:
+        r = results[case.name] = measure(
+            case,
+            seeds=args.seeds,
+            calls=calls,
+            scan_length=None if args.no_scan else scan_length,
+            min_seconds=args.min_seconds,
+        )
+        one, many = r["one_seed_steps_per_s"], r[f"{args.seeds}_seeds_seed_steps_per_s"]
+        timings = (
+            one,
+            many,
+            many / one,
+            r.get("scan_steps_per_s"),
+            r.get("scan_unrolled_steps_per_s"),
+            r["compile_s"],
+        )
+        print(ROW.format(case.name, *map(fmt, timings)), flush=True)
+        write_json(args.out, summary)
+    print_versus_lax(cases, results, args.seeds)
 
 
 if __name__ == "__main__":

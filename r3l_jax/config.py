@@ -10,6 +10,18 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+# How every 3x3 conv and transposed conv is computed (r3l_jax.networks): 'lax' is nn.Conv and
+# nn.ConvTranspose; 'patches' and 'patches_conv' take each output pixel's window (by strided slices,
+# or by lax.conv_general_dilated_patches) and multiply the windows by the kernel in one matmul. Same
+# function, same parameters: a checkpoint of one loads into another. Under jax.vmap over seeds the
+# lax conv becomes a grouped convolution, slow on XLA:GPU; the matmul becomes a batched matmul.
+ConvImpl = Literal["lax", "patches", "patches_conv"]
+# 'patches' is the default. One SAC update (batch 256, 32x32, filters 64) on a shared 2-core XLA:CPU:
+# 0.7x to 1.4x 'lax' for one seed (about 1x in most runs), 1.8x to 2.9x for two vmapped seeds, 40x
+# inside a rolled lax.scan; 'patches_conv' 0.2x (it takes the windows with a depthwise identity conv,
+# a grouped conv itself, slow on XLA:CPU).
+DEFAULT_CONV_IMPL: ConvImpl = "patches"
+
 
 @dataclasses.dataclass(frozen=True)
 class ObsSpec:
@@ -138,6 +150,8 @@ class Config:
     # Update coefficient of the running std estimates that normalise the VICE and RND rewards.
     reward_scale_coefficient: float = 0.99
     reward_scale_floor: float = 1e-3
+    # Of SAC's encoder, the VICE classifier, RND's networks and the VAE (see `ConvImpl`).
+    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
 
     @property
     def sac_obs(self) -> ObsSpec:

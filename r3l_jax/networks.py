@@ -2,17 +2,26 @@
 
 All modules take batched inputs (leading axes first). Images are uint8 HxWx3 and are rescaled to
 [-1, 1] inside the trunk; float images are taken as already rescaled (mixup feeds those).
+
+Convs come in implementations of one function with one parameter layout (`Config.conv_impl`):
+'lax' is `nn.Conv` / `nn.ConvTranspose`; 'patches' and 'patches_conv' are `PatchConv`, a patch
+extraction without parameters followed by one matmul with the kernel. Under `jax.vmap` over
+parameters (one set per seed) the lax conv becomes a grouped convolution, which XLA:GPU runs slowly
+(its backward pass worse); the matmul becomes a batched matmul.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax import lax
 
-from r3l_jax.config import ObsSpec
+from r3l_jax.config import DEFAULT_CONV_IMPL, ConvImpl, ObsSpec
 
 Observation = Mapping[str, jax.Array]
 
@@ -47,16 +56,155 @@ def check_observation(spec: ObsSpec, obs: Observation) -> None:
         )
 
 
+Pads = tuple[tuple[int, int], tuple[int, int]]
+
+
+def conv_same_padding(in_hw: Sequence[int], kernel_size: Sequence[int], strides: Sequence[int]) -> Pads:
+    """(low, high) per spatial axis of `nn.Conv(padding='SAME')`: output side ceil(input side / stride)."""
+    return tuple(lax.padtype_to_pads(tuple(in_hw), tuple(kernel_size), tuple(strides), "SAME"))
+
+
+def transposed_same_low_padding(kernel_size: int, stride: int) -> int:
+    """Zeros before the stride-dilated input in `nn.ConvTranspose(padding='SAME')`, one axis.
+
+    The dilated side (n - 1) s + 1 needs k + s - 2 more to give n s outputs of a stride-1 VALID conv;
+    lax puts the larger half first, but never more than k - 1.
+    """
+    return min(kernel_size - 1, math.ceil((kernel_size + stride - 2) / 2))
+
+
+def patches_by_slicing(x: jax.Array, window: Sequence[int], strides: Sequence[int], padding: Pads) -> jax.Array:
+    """[..., H, W, C] -> [..., OH, OW, wh*ww*C]: each output pixel's window of the zero-padded input,
+    ordered (wh, ww, C) as an HWIO kernel's rows."""
+    x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + list(padding) + [(0, 0)])
+    out_h, out_w = ((n - w) // s + 1 for n, w, s in zip(x.shape[-3:-1], window, strides, strict=True))
+    windows = []
+    for i in range(window[0]):
+        for j in range(window[1]):
+            rows = lax.slice_in_dim(x, i, i + (out_h - 1) * strides[0] + 1, strides[0], axis=x.ndim - 3)
+            windows.append(lax.slice_in_dim(rows, j, j + (out_w - 1) * strides[1] + 1, strides[1], axis=x.ndim - 2))
+    return jnp.concatenate(windows, axis=-1)
+
+
+def patches_by_conv(x: jax.Array, window: Sequence[int], strides: Sequence[int], padding: Pads) -> jax.Array:
+    """As `patches_by_slicing`, through `lax.conv_general_dilated_patches`, whose windows are ordered
+    (C, wh, ww) instead: see `kernel_rows`."""
+    flat = x.reshape((-1,) + x.shape[-3:])
+    patches = lax.conv_general_dilated_patches(
+        flat, tuple(window), tuple(strides), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    return patches.reshape(x.shape[:-3] + patches.shape[1:])
+
+
+PATCH_EXTRACTORS = {"patches": patches_by_slicing, "patches_conv": patches_by_conv}
+
+
+def kernel_rows(kernel: jax.Array, impl: ConvImpl) -> jax.Array:
+    """HWIO kernel -> [kh*kw*cin, cout], rows in the order of that impl's patch features."""
+    if impl == "patches_conv":
+        kernel = jnp.moveaxis(kernel, 2, 0)  # (cin, kh, kw, cout), as conv_general_dilated_patches
+    return kernel.reshape(-1, kernel.shape[-1])
+
+
+def patch_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, impl: ConvImpl) -> jax.Array:
+    """A conv (HWIO kernel, no bias) as patch extraction and one matmul."""
+    patches = PATCH_EXTRACTORS[impl](x, kernel.shape[:2], strides, padding)
+    return jnp.einsum("...k,ko->...o", patches, kernel_rows(kernel, impl))
+
+
+def depth_to_space(x: jax.Array, factor: int = 2) -> jax.Array:
+    """[..., H, W, f*f*C] -> [..., f*H, f*W, C]: each channel block becomes one sub-pixel."""
+    *lead, h, w, c = x.shape
+    x = x.reshape(*lead, h, w, factor, factor, c // factor**2)
+    x = jnp.moveaxis(x, -3, -4)  # [..., H, f, W, f, C]
+    return x.reshape(*lead, h * factor, w * factor, c // factor**2)
+
+
+def transposed_phase_taps(kernel_size: int, stride: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """One axis of a SAME transposed conv as `stride` output phases of a stride-1 conv of the input.
+
+    The dilated, padded input holds x[a] at s a + low, so output s a + p sums k[i] x[a + d] over the
+    taps with p + i - low = s d. Returns taps[p, d - d_min, i] (1 where tap i feeds phase p from
+    offset d) and the input padding (-d_min, d_max) that starts output a's window at x[a + d_min].
+    """
+    low = transposed_same_low_padding(kernel_size, stride)
+    feeds = [
+        (p, (p + i - low) // stride, i)
+        for p in range(stride)
+        for i in range(kernel_size)
+        if (p + i - low) % stride == 0
+    ]
+    d_min, d_max = min(d for _, d, _ in feeds), max(d for _, d, _ in feeds)
+    taps = np.zeros((stride, d_max - d_min + 1, kernel_size), np.float32)
+    for p, d, i in feeds:
+        taps[p, d - d_min, i] = 1.0
+    return taps, (-d_min, d_max)
+
+
+def patch_conv_transpose(x: jax.Array, kernel: jax.Array, stride: int, impl: ConvImpl) -> jax.Array:
+    """`nn.ConvTranspose(padding='SAME')` (HWIO kernel, no bias, one stride for both axes) without the
+    zeros of the dilated input: a stride-1 conv to stride^2 phases of each output channel, then
+    depth-to-space. For 3x3, stride 2: a 2x2 window; 9 of its 16 (offset, phase) pairs carry a tap."""
+    (taps_h, pad_h), (taps_w, pad_w) = (transposed_phase_taps(k, stride) for k in kernel.shape[:2])
+    # HIGHEST: only picks kernel entries, which TF32 (GPU default precision) would round.
+    phases = jnp.einsum("pai,qbj,ijco->abcpqo", taps_h, taps_w, kernel, precision=lax.Precision.HIGHEST)
+    phases = phases.reshape(phases.shape[:3] + (-1,))  # HWIO, output channels ordered (p, q, cout)
+    return depth_to_space(patch_conv(x, phases, (1, 1), (pad_h, pad_w), impl), stride)
+
+
+class PatchConv(nn.Module):
+    """`nn.Conv(padding='SAME')` (or, `transposed`, `nn.ConvTranspose(padding='SAME')`) as patch
+    extraction and one matmul: the same function, parameter names, shapes and initialisers."""
+
+    features: int
+    kernel_size: tuple[int, int] = (3, 3)
+    strides: tuple[int, int] = (1, 1)
+    transposed: bool = False
+    impl: ConvImpl = "patches"  # or 'patches_conv'
+    kernel_init: Callable = nn.linear.default_kernel_init
+    bias_init: Callable = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (*self.kernel_size, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", self.bias_init, (self.features,), jnp.float32)
+        if self.transposed:
+            if self.strides[0] != self.strides[1]:
+                raise ValueError(f"PatchConv(transposed=True) takes one stride for both axes, got {self.strides}")
+            return patch_conv_transpose(x, kernel, self.strides[0], self.impl) + bias
+        padding = conv_same_padding(x.shape[-3:-1], self.kernel_size, self.strides)
+        return patch_conv(x, kernel, self.strides, padding, self.impl) + bias
+
+
+def conv3x3(
+    features: int,
+    strides: int = 1,
+    impl: ConvImpl = DEFAULT_CONV_IMPL,
+    transposed: bool = False,
+    name: str | None = None,
+) -> nn.Module:
+    """A 3x3 SAME conv (or transposed conv) layer in the implementation `impl` (module docstring).
+
+    Inside `nn.compact`, pass `name`: the default names of nn.Conv and PatchConv differ, and a
+    checkpoint written with one impl must load into the other.
+    """
+    if impl == "lax":
+        layer = nn.ConvTranspose if transposed else nn.Conv
+        return layer(features, (3, 3), strides=(strides, strides), padding="SAME", name=name)
+    return PatchConv(features, (3, 3), (strides, strides), transposed=transposed, impl=impl, name=name)
+
+
 class ConvTrunk(nn.Module):
     """3x3 stride-2 SAME convs with LeakyReLU, no pooling, flattened (the paper's conv encoders)."""
 
     filters: Sequence[int]
+    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
         x = pixels_to_signed_unit(pixels)
-        for features in self.filters:
-            x = nn.leaky_relu(nn.Conv(features, (3, 3), strides=(2, 2), padding="SAME")(x))
+        for i, features in enumerate(self.filters):
+            x = nn.leaky_relu(conv3x3(features, 2, self.conv_impl, name=f"Conv_{i}")(x))
         return x.reshape(x.shape[:-3] + (-1,))
 
 
@@ -79,13 +227,14 @@ class ObservationEncoder(nn.Module):
 
     spec: ObsSpec
     conv_filters: Sequence[int]
+    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
 
     @nn.compact
     def __call__(self, obs: Observation) -> jax.Array:
         check_observation(self.spec, obs)
         parts = [obs[name].astype(jnp.float32) for name, _ in self.spec.vector_dims]
         if self.spec.image_key is not None:
-            parts.insert(0, ConvTrunk(self.conv_filters)(obs[self.spec.image_key]))
+            parts.insert(0, ConvTrunk(self.conv_filters, self.conv_impl)(obs[self.spec.image_key]))
         return jnp.concatenate(parts, axis=-1)
 
 
@@ -129,9 +278,10 @@ class Critic(nn.Module):
     conv_filters: Sequence[int]
     hidden: Sequence[int]
     num_critics: int
+    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
 
     def setup(self):
-        self.encoder = ObservationEncoder(self.spec, self.conv_filters)
+        self.encoder = ObservationEncoder(self.spec, self.conv_filters, self.conv_impl)
         self.heads = QEnsemble(self.hidden, self.num_critics)
 
     def __call__(self, obs: Observation, action: jax.Array) -> jax.Array:

@@ -54,7 +54,8 @@ class RNDNetworks:
 
 def make_networks(config: Config) -> RNDNetworks:
     rnd = config.rnd
-    net = EmbeddingNet(ObservationEncoder(config.rnd_obs, rnd.conv_filters), rnd.hidden, rnd.embedding_dim)
+    encoder = ObservationEncoder(config.rnd_obs, rnd.conv_filters, config.conv_impl)
+    net = EmbeddingNet(encoder, rnd.hidden, rnd.embedding_dim)
     return RNDNetworks(net, optax.adam(rnd.learning_rate))
 
 

@@ -23,33 +23,33 @@ import numpy as np
 import optax
 from flax import struct
 
-from r3l_jax.config import Config
+from r3l_jax.config import DEFAULT_CONV_IMPL, Config, ConvImpl
 from r3l_jax.gradients import any_nonfinite, gradient_step
-from r3l_jax.networks import ConvTrunk
+from r3l_jax.networks import ConvTrunk, conv3x3, depth_to_space
 from r3l_jax.vice import sigmoid_cross_entropy
 
 Params = Any
 
 
-def depth_to_space(x: jax.Array, factor: int = 2) -> jax.Array:
-    """[..., H, W, f*f*C] -> [..., f*H, f*W, C]: each channel block becomes one sub-pixel."""
-    *lead, h, w, c = x.shape
-    x = x.reshape(*lead, h, w, factor, factor, c // factor**2)
-    x = jnp.moveaxis(x, -3, -4)  # [..., H, f, W, f, C]
-    return x.reshape(*lead, h * factor, w * factor, c // factor**2)
-
-
-class Upsample(nn.Module):
-    """x2 upsampling with `features` output channels (`VAEConfig.upsampling`)."""
+class SubpixelUpsample(nn.Module):
+    """x2 upsampling: a 3x3 conv to 4x `features` channels, then depth-to-space."""
 
     features: int
-    mode: str
+    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        if self.mode == "transpose":
-            return nn.ConvTranspose(self.features, (3, 3), strides=(2, 2), padding="SAME")(x)
-        return depth_to_space(nn.Conv(4 * self.features, (3, 3), padding="SAME")(x))
+        return depth_to_space(conv3x3(4 * self.features, 1, self.conv_impl, name="Conv_0")(x))
+
+
+def upsampling_layer(features: int, mode: str, conv_impl: ConvImpl) -> nn.Module:
+    """x2 upsampling with `features` output channels (`VAEConfig.upsampling`).
+
+    'transpose' is the bare transposed conv, not wrapped, so its parameters keep their place.
+    """
+    if mode == "transpose":
+        return conv3x3(features, 2, conv_impl, transposed=True)
+    return SubpixelUpsample(features, conv_impl)
 
 
 class VAE(nn.Module):
@@ -60,9 +60,10 @@ class VAE(nn.Module):
     latent_dim: int
     image_shape: tuple[int, int, int]
     upsampling: str = "transpose"
+    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
 
     def setup(self):
-        self.trunk = ConvTrunk(self.conv_filters)
+        self.trunk = ConvTrunk(self.conv_filters, self.conv_impl)
         self.to_moments = nn.Dense(2 * self.latent_dim)
         downsample = 2 ** len(self.deconv_filters)
         self.base_shape = (
@@ -71,10 +72,8 @@ class VAE(nn.Module):
             self.conv_filters[-1],
         )
         self.from_latent = nn.Dense(int(np.prod(self.base_shape)))
-        self.deconvs = [
-            nn.ConvTranspose(f, (3, 3), strides=(2, 2), padding="SAME") for f in self.deconv_filters
-        ]
-        self.to_logits = nn.Conv(self.image_shape[-1], (3, 3), padding="SAME")
+        self.deconvs = [upsampling_layer(f, self.upsampling, self.conv_impl) for f in self.deconv_filters]
+        self.to_logits = conv3x3(self.image_shape[-1], 1, self.conv_impl)
 
     def encode(self, pixels: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean, log_var = jnp.split(self.to_moments(self.trunk(pixels)), 2, axis=-1)
@@ -111,7 +110,7 @@ def make_networks(config: Config) -> VAENetworks:
     shape = config.obs.image_shape
     if shape[0] % 2 ** len(vae.deconv_filters) or shape[1] % 2 ** len(vae.deconv_filters):
         raise ValueError(f"VAE needs image sides divisible by {2 ** len(vae.deconv_filters)}, got {shape}")
-    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling)
+    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling, config.conv_impl)
     return VAENetworks(net, optax.adam(vae.learning_rate))
 
 

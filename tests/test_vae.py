@@ -99,3 +99,5 @@ def test_depth_to_space_and_subpixel_decoder():
     state = vae.init(networks, jax.random.key(0))
     logits, _, _ = networks.vae.apply(state.params, jnp.zeros((2, 16, 16, 3), jnp.uint8), jax.random.key(1))
     assert logits.shape == (2, 16, 16, 3)
+    # A conv to 4x the channels, not a transposed conv: the option used to be ignored.
+    assert state.params["params"]["deconvs_0"]["Conv_0"]["kernel"].shape[-1] == 4 * config.vae.deconv_filters[0]
