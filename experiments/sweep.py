@@ -1,0 +1,124 @@
+"""Reproduce the paper's simulated figures: every (task, method) trained with its seeds vmapped.
+
+    python -m experiments.sweep --seeds 10                      # Fig. 7's five methods on the three tasks
+    python -m experiments.sweep --seeds 10 --figures 4          # the eight Fig. 4 cells on the free object
+    python -m experiments.sweep --tasks valve --profile cpu --out runs/valve_cpu
+    python -m experiments.sweep ... --resume                    # skip finished runs, resume interrupted ones
+
+Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); `<out>/sweep.json` records the
+sweep's arguments, so a directory holding another sweep is refused. The figures are written at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+import envs
+from experiments import train
+from experiments.profiles import PROFILES
+from r3l_jax import methods
+
+SWEEP_FILE = "sweep.json"
+FIGURES = ("4", "5", "7", "all")
+
+
+def planned_runs(tasks: list[str], method_names: list[str] | None, figures: str) -> list[tuple[str, str]]:
+    """(task, method) pairs: the methods asked for, else those the figures need."""
+    if method_names:
+        return [(task, method) for task in tasks for method in method_names]
+    runs = []
+    if figures in ("7", "5", "all"):
+        runs += [(task, method) for task in tasks for method in methods.FIG7_METHODS]
+    if figures in ("4", "all"):
+        fig4_task = "free_object" if "free_object" in tasks else tasks[0]
+        runs += [(fig4_task, cell.name) for cell in methods.FIG4_CELLS]
+    return list(dict.fromkeys(runs))
+
+
+def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
+    path = out / SWEEP_FILE
+    if path.exists():
+        stored = json.loads(path.read_text())
+        if stored != record:
+            changed = sorted(k for k in set(stored) | set(record) if stored.get(k) != record.get(k))
+            raise train.RunError(
+                f"{out} holds another sweep (differs in {', '.join(changed)}); choose another --out"
+            )
+        if not resume:
+            raise train.RunError(f"{out} already holds this sweep; pass --resume to continue it")
+        return
+    if out.exists() and any(out.iterdir()):
+        raise train.RunError(f"{out} is not empty and holds no {SWEEP_FILE}: not a sweep directory")
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=2))
+
+
+def run_sweep(args: argparse.Namespace) -> list[dict]:
+    out = Path(args.out)
+    profile = train.resolve_profile(args.profile)
+    runs = planned_runs(args.tasks, args.methods, args.figures)
+    record = {"seeds": args.seeds, "profile": profile, "runs": [list(r) for r in runs], "seed": args.seed}
+    check_sweep_dir(out, record, args.resume)
+    summaries, start = [], time.perf_counter()
+    for index, (task, method) in enumerate(runs):
+        run_dir = out / task / method
+        if (run_dir / train.SUMMARY_FILE).exists():
+            print(f"[{index + 1}/{len(runs)}] {task} {method}: done already", flush=True)
+            summaries.append(json.loads((run_dir / train.SUMMARY_FILE).read_text()))
+            continue
+        print(f"[{index + 1}/{len(runs)}] {task} {method} ({profile}, {args.seeds} seeds)", flush=True)
+        run_args = train.parse_args(
+            ["--task", task, "--method", method, "--seeds", str(args.seeds), "--out", str(run_dir),
+             "--profile", profile, "--seed", str(args.seed)] + (["--no-progress"] if args.no_progress else [])
+        )
+        config = train.config_from_args(run_args)
+        resume = run_dir.exists() and any(run_dir.iterdir())
+        summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress))
+        elapsed = time.perf_counter() - start
+        print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
+    from experiments import figures
+
+    written = figures.write_figures(out)
+    print(f"figures: {', '.join(str(p) for p in written)}")
+    return summaries
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--tasks", nargs="+", default=list(envs.TASKS), choices=list(envs.TASKS))
+    parser.add_argument("--methods", nargs="+", choices=list(methods.METHODS),
+                        help="default: the methods the figures need")
+    parser.add_argument("--figures", default="7", choices=FIGURES)
+    parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
+    parser.add_argument("--out", default="runs/sweep")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    return args
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    args = parse_args(argv)
+    print(f"devices: {jax.devices()}", flush=True)
+    try:
+        run_sweep(args)
+    except (train.RunError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
