@@ -1,0 +1,294 @@
+"""`experiments.figures`: the bootstrap interval against known distributions, Fig. 4's threshold crossing,
+every output of a small synthetic sweep, and bad input refused with one message and nothing written."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import figures, train
+from r3l_jax import methods
+from r3l_jax.run_log import MetricsWriter
+
+ROOT = Path(__file__).resolve().parents[1]
+SEEDS = 3
+STARTS = 4
+CYCLE = 50  # env steps per training record
+EVAL_EVERY = 500
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------------------------------- bootstrap
+
+
+def test_bootstrap_ci_covers_the_true_mean_about_95_percent_of_the_time():
+    # 400 independent experiments of 30 seeds each, one per column: one vectorised call.
+    values = np.random.default_rng(0).normal(3.0, 2.0, size=(30, 400))
+    mean, low, high = figures.bootstrap_ci(values, resamples=2000, rng=1)
+    assert mean.shape == low.shape == high.shape == (400,)
+    np.testing.assert_allclose(mean, values.mean(axis=0))
+    assert np.all(low <= mean) and np.all(mean <= high)
+    coverage = np.mean((low <= 3.0) & (3.0 <= high))
+    assert 0.90 <= coverage <= 0.98, coverage
+
+
+def test_bootstrap_ci_width_scales_like_one_over_sqrt_n():
+    rng = np.random.default_rng(2)
+    widths = {}
+    for n in (16, 64):
+        _, low, high = figures.bootstrap_ci(rng.normal(0.0, 1.0, size=(n, 300)), resamples=2000, rng=3)
+        widths[n] = np.mean(high - low)
+    assert widths[16] / widths[64] == pytest.approx(2.0, rel=0.1)
+    assert widths[64] == pytest.approx(2 * 1.96 / np.sqrt(64), rel=0.1)
+
+
+def test_bootstrap_ci_one_seed_scalars_and_determinism():
+    mean, low, high = figures.bootstrap_ci(np.array([[0.5, 0.7, 0.9]]))
+    np.testing.assert_array_equal(low, mean)
+    np.testing.assert_array_equal(high, mean)
+    samples = np.array([0.1, 0.4, 0.2, 0.9, 0.3])
+    first, second = figures.bootstrap_ci(samples, rng=7), figures.bootstrap_ci(samples, rng=7)
+    assert first == second and np.ndim(first[0]) == 0
+    assert first[0] == pytest.approx(samples.mean())
+    _, narrow_low, narrow_high = figures.bootstrap_ci(samples, confidence=0.5, rng=7)
+    assert first[1] < narrow_low <= narrow_high < first[2]
+    with pytest.raises(ValueError):
+        figures.bootstrap_ci(np.zeros((0, 3)))
+
+
+# ------------------------------------------------------------------------------------------- Fig. 4
+
+
+def test_steps_to_threshold_needs_a_whole_window_below():
+    steps = np.arange(1, 41) * CYCLE
+    measure = np.where(steps < 1000, 5.0, 0.05)
+    # The first window of 10 records all at or after step 1000 ends 9 records later.
+    assert figures.steps_to_threshold(steps, measure, 0.15, 10) == 1000 + 9 * CYCLE
+    dip = np.full(40, 1.0)
+    dip[5:8] = 0.0  # a dip shorter than the window does not count
+    assert figures.steps_to_threshold(steps, dip, 0.15, 10) is None
+    assert figures.steps_to_threshold(steps[:5], np.zeros(5), 0.15, 10) is None
+    assert figures.steps_to_threshold(steps, np.full(40, 0.5), 0.5, 10) is None  # strictly below
+
+
+def test_fig4_cells_outcomes():
+    def run(method, measure):
+        series = figures.Series(np.arange(1, 21) * CYCLE, np.tile(measure, (SEEDS, 1)))
+        empty = figures.Series(np.zeros(0, np.int64), np.zeros((SEEDS, 0)))
+        return figures.Run("free_object", method, Path(method), True, 1000, empty, empty, series)
+
+    runs = {
+        "sac_state_true_resets": run("sac_state_true_resets", np.r_[np.ones(5), np.zeros(15)]),
+        "sac_pixels_vice_reset_free": run("sac_pixels_vice_reset_free", np.full(20, 0.5)),
+    }
+    outcomes = {cell.method: cell.outcome for cell in figures.fig4_cells(runs)}
+    assert len(outcomes) == 8 and set(outcomes) == {cell.name for cell in methods.FIG4_CELLS}
+    assert outcomes["sac_state_true_resets"] == "reached"
+    assert outcomes["sac_pixels_vice_reset_free"] == "not reached"
+    assert sum(o == "no run" for o in outcomes.values()) == 6
+
+
+def test_fig5_method_choice():
+    assert figures.choose_fig5_method({"r3l", "vice", "vice_vae"}, "vice") == "vice"
+    assert figures.choose_fig5_method({"r3l", "vice_vae"}, "vice") == "vice_vae"
+    assert figures.choose_fig5_method({"r3l", "reset_controller_vae"}, "vice") is None
+    assert figures.choose_fig5_method({"r3l"}, "r3l") == "r3l"
+
+
+def test_every_method_has_its_own_colour():
+    colours = [figures.method_colour(name) for name in methods.METHODS]
+    assert len(set(colours)) == len(colours)
+    assert figures.method_colour("something_new") == figures.method_colour("something_new")
+
+
+# ------------------------------------------------------------------------------------- synthetic sweep
+
+
+def write_run(run_dir: Path, train_curve, eval_curve, env_steps: int, complete: bool = True) -> None:
+    """A run in `experiments.train`'s format: records built by its own `seed_means`."""
+    rng = np.random.default_rng(len(str(run_dir)))
+    offsets = np.linspace(-0.02, 0.02, SEEDS)
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps({"seeds": SEEDS}))
+
+    def evaluation(step):
+        measure = eval_curve(step) + offsets[:, None] + 0.01 * rng.standard_normal((SEEDS, STARTS))
+        return {"eval/measure": measure, "eval/success": (measure < 0.26).astype(np.float32)}
+
+    with MetricsWriter(run_dir, tensorboard=False) as writer:
+        writer.write(0, train.seed_means(evaluation(0)))
+        for step in range(CYCLE, env_steps + 1, CYCLE):
+            metrics = {"forward/train/eval_measure": train_curve(step) + offsets, "forward/sac/alpha": np.ones(SEEDS)}
+            if step % EVAL_EVERY == 0:
+                metrics |= evaluation(step)
+            writer.write(step, train.seed_means(metrics))
+    if complete:
+        last = evaluation(env_steps)
+        summary = {"task": run_dir.parent.name, "method": run_dir.name, "seeds": SEEDS, "env_steps": env_steps}
+        summary |= {"eval_measure": last["eval/measure"].tolist(), "eval_success": last["eval/success"].tolist()}
+        (run_dir / "summary.json").write_text(json.dumps(summary))
+
+
+def decaying(start: float, end: float, scale: float = 800.0):
+    return lambda step: end + (start - end) * np.exp(-step / scale)
+
+
+def make_sweep(sweep: Path) -> Path:
+    write_run(sweep / "valve/r3l", decaying(2.0, 0.1), decaying(2.0, 0.2), 2000)
+    write_run(sweep / "valve/vice", decaying(2.0, 0.1), decaying(2.0, 1.0), 2000)
+    write_run(sweep / "valve/vice_vae", decaying(2.0, 0.1), decaying(2.0, 0.8), 1000, complete=False)
+    write_run(sweep / "free_object/r3l", decaying(1.0, 0.1), decaying(1.0, 0.3), 2000)
+    write_run(sweep / "free_object/vice", decaying(1.0, 0.1), decaying(1.0, 0.9), 2000)
+    # Reaches the threshold: the first full window of 10 records at >= step 1000 ends at 1450.
+    write_run(sweep / "free_object/sac_state_true_resets", lambda s: 5.0 if s < 1000 else 0.05, decaying(1, 0.2), 2000)
+    write_run(sweep / "free_object/sac_pixels_vice_reset_free", lambda s: 0.5, decaying(1.0, 0.9), 2000)
+    write_run(sweep / "free_object/sac_state_true_reset_free", decaying(1.0, 0.3), decaying(1, 0.5), 1000, False)
+    return sweep
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory) -> Path:
+    return make_sweep(tmp_path_factory.mktemp("sweep") / "demo")
+
+
+@pytest.fixture(scope="module")
+def drawn(sweep) -> list[Path]:
+    return figures.write_figures(sweep)
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+EXPECTED = {
+    "fig7.png",
+    "fig7_valve.png",
+    "fig7_valve.csv",
+    "fig7_free_object.png",
+    "fig7_free_object.csv",
+    "fig7_final.md",
+    "fig7_final.csv",
+    "fig4_free_object.png",
+    "fig4_free_object.csv",
+    "fig4_free_object.md",
+    "fig5_valve.png",
+    "fig5_valve.csv",
+    "fig5_free_object.png",
+    "fig5_free_object.csv",
+}
+
+
+def test_write_figures_writes_every_output(sweep, drawn):
+    out = sweep / "figures"
+    assert drawn[-1] == sweep / "summary.md"
+    assert {p.name for p in drawn[:-1]} == EXPECTED and all(p.parent == out for p in drawn[:-1])
+    assert {p.name for p in out.iterdir()} == EXPECTED
+    assert not list(sweep.glob(".figures-*"))  # the staging directory is gone
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 5000
+
+
+def test_fig7_csv_and_final_table(sweep, drawn):
+    rows = read_csv(sweep / "figures/fig7_valve.csv")
+    assert [r["method"] for r in rows[:1]] == ["r3l"]
+    assert {r["method"] for r in rows} == {"r3l", "vice", "vice_vae"}
+    r3l = [r for r in rows if r["method"] == "r3l"]
+    assert [int(r["step"]) for r in r3l] == list(range(0, 2001, EVAL_EVERY))
+    assert all(int(r["n_seeds"]) == SEEDS and float(r["low"]) <= float(r["mean"]) <= float(r["high"]) for r in r3l)
+    # The last evaluation of the incomplete run is where it stopped.
+    assert int([r for r in rows if r["method"] == "vice_vae"][-1]["step"]) == 1000
+    final = read_csv(sweep / "figures/fig7_final.csv")
+    r3l_final = next(r for r in final if r["task"] == "valve" and r["method"] == "r3l")
+    assert float(r3l_final["mean"]) == pytest.approx(float(r3l[-1]["mean"]))
+    assert {(r["method"], r["complete"]) for r in final if r["task"] == "valve"} == {
+        ("r3l", "1"),
+        ("vice", "1"),
+        ("vice_vae", "0"),
+    }
+    assert "VICE + VAE (incomplete)" in (sweep / "figures/fig7_final.md").read_text()
+    # Fig. 4 cells are not Fig. 7 lines.
+    assert {r["method"] for r in read_csv(sweep / "figures/fig7_free_object.csv")} == {"r3l", "vice"}
+
+
+def test_fig4_outputs(sweep, drawn):
+    rows = {r["method"]: r for r in read_csv(sweep / "figures/fig4_free_object.csv")}
+    assert len(rows) == 8
+    assert rows["sac_state_true_resets"]["outcome"] == "reached"
+    assert rows["sac_state_true_resets"]["steps_to_threshold"] == "1450"
+    assert rows["sac_pixels_vice_reset_free"]["outcome"] == "not reached"
+    assert rows["sac_pixels_vice_reset_free"]["steps_to_threshold"] == ""
+    assert rows["sac_state_true_reset_free"]["complete"] == "0"
+    assert rows["sac_pixels_true_resets"]["outcome"] == "no run"
+    table = (sweep / "figures/fig4_free_object.md").read_text()
+    assert "1,450" in table and "not reached (incomplete)" in table and "no run" in table
+
+
+def test_fig5_outputs(sweep, drawn):
+    rows = read_csv(sweep / "figures/fig5_free_object.csv")
+    assert {r["method"] for r in rows} == {"vice"} and {r["measure"] for r in rows} == {"training", "evaluation"}
+    training = [int(r["step"]) for r in rows if r["measure"] == "training"]
+    # Trailing windows of 10 records of 50 env steps: the first ends at step 500.
+    assert training[0] == figures.SMOOTHING_WINDOW * CYCLE and training[-1] == 2000
+
+
+def test_summary_links_every_file(sweep, drawn):
+    text = (sweep / "summary.md").read_text()
+    for name in EXPECTED - {"fig7_final.md", "fig4_free_object.md"}:
+        assert f"(figures/{name})" in text, name
+    assert "| valve | `vice_vae` | 3 | 1,000 | incomplete |" in text
+    assert "R3L" in text and "not reached" in text
+
+
+def test_out_dir_takes_everything(sweep, tmp_path):
+    written = figures.write_figures(sweep, tmp_path / "elsewhere")
+    assert written[-1] == tmp_path / "elsewhere" / "summary.md"
+    assert "![Fig. 7, all tasks](fig7.png)" in written[-1].read_text()
+
+
+# ------------------------------------------------------------------------------------------- bad input
+
+
+def corrupt_sweep(tmp_path: Path) -> Path:
+    sweep = tmp_path / "bad"
+    write_run(sweep / "valve/r3l", decaying(2, 0.1), decaying(2, 0.2), 500)
+    write_run(sweep / "valve/vice", decaying(2, 0.1), decaying(2, 1.0), 500)
+    path = sweep / "valve/vice/metrics.jsonl"
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines[:2] + ['{"step": 10, "eval/meas\n'] + lines[2:]))
+    return sweep
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [("missing", "no such directory"), ("empty", "holds no run directories"), ("corrupt", "metrics.jsonl:3")],
+)
+def test_bad_input_one_message_nothing_written(tmp_path, capsys, case, message):
+    sweep = {"missing": tmp_path / "nope", "empty": tmp_path / "empty"}.get(case)
+    if case == "empty":
+        (sweep / "valve").mkdir(parents=True)
+    if case == "corrupt":
+        sweep = corrupt_sweep(tmp_path)
+    before = sorted(tmp_path.rglob("*"))
+    assert figures.main([str(sweep)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_cli_refuses_a_corrupt_line_and_draws_a_cut_final_one(tmp_path):
+    sweep = corrupt_sweep(tmp_path)
+    command = [sys.executable, "-m", "experiments.figures", str(sweep)]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "corrupt metrics record" in result.stderr
+    assert not (sweep / "figures").exists() and not (sweep / "summary.md").exists()
+    # A final line cut short by a crash is a running run's normal state: dropped, and the rest drawn.
+    path = sweep / "valve/vice/metrics.jsonl"
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines[:2] + lines[3:]) + '{"step": 55')
+    written = figures.write_figures(sweep)
+    assert (sweep / "figures/fig7_valve.png").exists() and written[-1] == sweep / "summary.md"
