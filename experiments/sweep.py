@@ -48,9 +48,7 @@ def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
         stored = json.loads(path.read_text())
         if stored != record:
             changed = sorted(k for k in set(stored) | set(record) if stored.get(k) != record.get(k))
-            raise train.RunError(
-                f"{out} holds another sweep (differs in {', '.join(changed)}); choose another --out"
-            )
+            raise train.RunError(f"{out} holds another sweep (differs in {', '.join(changed)}); choose another --out")
         if not resume:
             raise train.RunError(f"{out} already holds this sweep; pass --resume to continue it")
         return
@@ -75,8 +73,21 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
             continue
         print(f"[{index + 1}/{len(runs)}] {task} {method} ({profile}, {args.seeds} seeds)", flush=True)
         run_args = train.parse_args(
-            ["--task", task, "--method", method, "--seeds", str(args.seeds), "--out", str(run_dir),
-             "--profile", profile, "--seed", str(args.seed)] + (["--no-progress"] if args.no_progress else [])
+            [
+                "--task",
+                task,
+                "--method",
+                method,
+                "--seeds",
+                str(args.seeds),
+                "--out",
+                str(run_dir),
+                "--profile",
+                profile,
+                "--seed",
+                str(args.seed),
+            ]
+            + (["--no-progress"] if args.no_progress else [])
         )
         config = train.config_from_args(run_args)
         resume = run_dir.exists() and any(run_dir.iterdir())
@@ -94,8 +105,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--tasks", nargs="+", default=list(envs.TASKS), choices=list(envs.TASKS))
-    parser.add_argument("--methods", nargs="+", choices=list(methods.METHODS),
-                        help="default: the methods the figures need")
+    parser.add_argument(
+        "--methods", nargs="+", choices=list(methods.METHODS), help="default: the methods the figures need"
+    )
     parser.add_argument("--figures", default="7", choices=FIGURES)
     parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
     parser.add_argument("--out", default="runs/sweep")

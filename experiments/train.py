@@ -217,7 +217,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--goal-images", help="a folder of your own goal photos (PNG/JPEG) for the task's classifier")
     parser.add_argument("--env-steps", type=int, help="override the profile's env steps per seed")
     parser.add_argument("--num-envs", type=int, help="environments per seed (default 1: one robot)")
-    parser.add_argument("--program", choices=("auto", "cycle", "step"), help="how the iteration is compiled")
+    parser.add_argument("--program", choices=("cycle", "step"), help="one program per cycle (default) or per env step")
     parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")

@@ -13,11 +13,13 @@ The environment is never reset unless the method is episodic (then before every 
 task policy, so an episode is one turn of H steps and the replay's segments never straddle a
 reset). Metrics are the means over the cycle's steps, returned once per call.
 
-How the program is cut: on an accelerator the cycle is one jitted program (a `lax.scan` of H
-steps per turn). XLA:CPU runs convolution gradients inside a rolled loop body 15-36x slower than
-the same body as its own program (benchmarks/update_throughput.py), so on a CPU the same pure
-functions are compiled one env step at a time and driven from Python; state stays on the device
-and metrics still come back once per cycle. `program="cycle"` or `"step"` forces either.
+How the program is cut: the whole cycle is one jitted program (a `lax.scan` of H steps per turn)
+on every backend. With `lax.conv` kernels, XLA:CPU ran convolution gradients inside a rolled loop
+15-36x slower than as separate programs; with the patch convolutions (`Config.conv_impl`, the
+default) that is gone, and on a 2-core CPU the one program ran 2.2x the per-step loop (r3l, valve,
+paper sizes, one seed: 6.5 against 3.0 env steps/s, benchmarks/train_throughput.py). The per-step
+cut stays as `program="step"`: the same pure functions compiled one env step at a time and driven
+from Python, the structure of the authors' loop, which the benchmark measures against.
 
 Deviations from the authors' code (kept as options where they change results): one replay D
 shared by both policies, as Algorithm 1 says (`shared_replay=False`: one pool per policy, VICE
@@ -70,7 +72,7 @@ class IterationConfig:
     physics: str = "auto"
     # Which of the task's reset states a reset controller learns toward (`envs.Task.reset_goals`).
     reset_goal: int = 0
-    program: Literal["auto", "cycle", "step"] = "auto"
+    program: Literal["cycle", "step"] = "cycle"
 
     def __post_init__(self):
         if self.task not in envs.TASKS:
@@ -81,8 +83,8 @@ class IterationConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.vice_steps < 0:
             raise ValueError(f"vice_steps must be >= 0, got {self.vice_steps}")
-        if self.program not in ("auto", "cycle", "step"):
-            raise ValueError(f"program must be 'auto', 'cycle' or 'step', got {self.program!r}")
+        if self.program not in ("cycle", "step"):
+            raise ValueError(f"program must be 'cycle' or 'step', got {self.program!r}")
 
     @property
     def method_spec(self) -> methods.Method:
@@ -309,8 +311,6 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
         return run.replace(train=train.replace(key=key)), metrics
 
     program = config.program
-    if program == "auto":
-        program = "step" if jax.default_backend() == "cpu" else "cycle"
     seeds = jax.vmap
     has_vice = any(role.extrinsic == "vice" for _, role in roles) and config.vice_steps > 0
 

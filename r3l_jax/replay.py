@@ -67,9 +67,7 @@ class Replay:
     def nbytes(self) -> int:
         """Bytes of one buffer (one seed)."""
         per_obs = sum(np.prod(s.shape) * s.dtype.itemsize for s in jax.tree.leaves(self.observation_spec))
-        per_transition = sum(
-            np.prod(s.shape) * s.dtype.itemsize for s in jax.tree.leaves(self.transition_spec)
-        )
+        per_transition = sum(np.prod(s.shape) * s.dtype.itemsize for s in jax.tree.leaves(self.transition_spec))
         slots = self.capacity_segments * self.num_envs
         return int(slots * ((self.segment_length + 1) * per_obs + self.segment_length * per_transition))
 
@@ -96,9 +94,7 @@ class Replay:
     def _check(self, name: str, spec: dict, data: dict, steps: int) -> None:
         want = jax.tree.map(lambda s: ((steps, self.num_envs) + s.shape, s.dtype), spec)
         got = jax.tree.map(lambda x: (tuple(x.shape), x.dtype), data)
-        if jax.tree.structure(spec) != jax.tree.structure(data) or jax.tree.leaves(want) != jax.tree.leaves(
-            got
-        ):
+        if jax.tree.structure(spec) != jax.tree.structure(data) or jax.tree.leaves(want) != jax.tree.leaves(got):
             raise ValueError(f"replay {name}: expected {want}, got {got}")
 
     def add(self, state: ReplayState, observations: dict, transitions: dict) -> ReplayState:

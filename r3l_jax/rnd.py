@@ -63,9 +63,7 @@ def redraw_normal(params: Params, key: jax.Array, std: float) -> Params:
     """Every leaf, biases included, redrawn from N(0, std^2): the authors' target initialisation."""
     leaves, treedef = jax.tree.flatten(params)
     keys = jax.random.split(key, len(leaves))
-    return treedef.unflatten(
-        [std * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves, strict=True)]
-    )
+    return treedef.unflatten([std * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves, strict=True)])
 
 
 def init(networks: RNDNetworks, config: Config, key: jax.Array) -> RNDState:

@@ -22,9 +22,7 @@ def init_running_scale() -> RunningScale:
     return RunningScale(jnp.ones((), jnp.float32))
 
 
-def update_running_scale(
-    stats: RunningScale, values: jax.Array, coefficient: float, floor: float
-) -> RunningScale:
+def update_running_scale(stats: RunningScale, values: jax.Array, coefficient: float, floor: float) -> RunningScale:
     """s <- c s + (1 - c) max(std(values), floor)."""
     batch_std = jnp.maximum(jnp.std(values), floor)
     return RunningScale(coefficient * stats.scale + (1.0 - coefficient) * batch_std)

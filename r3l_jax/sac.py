@@ -131,9 +131,7 @@ def make_losses(networks: SACNetworks, config: Config) -> SACLosses:
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch, reward, key):
         """J_Q = 0.5 E[(Q_i(s, a) - y)^2] summed over the twin critics (Eq. 5)."""
         batch_size = batch["action"].shape[0]
-        features = critic.apply(
-            critic_params, concat_batches(batch["obs"], batch["next_obs"]), method=Critic.encode
-        )
+        features = critic.apply(critic_params, concat_batches(batch["obs"], batch["next_obs"]), method=Critic.encode)
         obs_features, next_features = features[:batch_size], jax.lax.stop_gradient(features[batch_size:])
         next_action, next_log_prob = sample_tanh_gaussian(*actor.apply(actor_params, next_features), key)
         next_q = critic.apply(target_critic_params, batch["next_obs"], next_action)

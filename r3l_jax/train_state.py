@@ -86,9 +86,7 @@ class Updates(NamedTuple):
     vae: Any
 
 
-def make_networks(
-    config: Config, *, with_vice: bool = True, with_rnd: bool = True, with_vae: bool = False
-) -> Networks:
+def make_networks(config: Config, *, with_vice: bool = True, with_rnd: bool = True, with_vae: bool = False) -> Networks:
     return Networks(
         sac.make_networks(config),
         vice.make_networks(config) if with_vice else None,
@@ -195,14 +193,10 @@ def make_policy_update(
             reward, metrics["reward/rnd"] = reward + weights.rnd * intrinsic, jnp.mean(intrinsic)
             metrics.update(rnd_metrics)
         if vae_params is not None:
-            latent = {
-                k: vae.encode_observation(networks.vae, vae_params, batch[k]) for k in ("obs", "next_obs")
-            }
+            latent = {k: vae.encode_observation(networks.vae, vae_params, batch[k]) for k in ("obs", "next_obs")}
             batch = {**batch, **latent}
         sac_state, sac_metrics = updates.sac(policy.sac, batch, reward, key_sac)
-        metrics.update(
-            sac_metrics, **{"reward/total": jnp.mean(reward), "replay/nonfinite": any_nonfinite(batch)}
-        )
+        metrics.update(sac_metrics, **{"reward/total": jnp.mean(reward), "replay/nonfinite": any_nonfinite(batch)})
         new_policy = policy.replace(
             sac=sac_state, rnd=rnd_state, extrinsic_reward_scale=extrinsic_scale, rnd_reward_scale=rnd_scale
         )

@@ -125,20 +125,14 @@ def gaussian_kl(mean: jax.Array, log_var: jax.Array) -> jax.Array:
     return 0.5 * jnp.sum(jnp.square(mean) + jnp.exp(log_var) - 1.0 - log_var, axis=-1)
 
 
-def reconstruction_nll(
-    logits: jax.Array, pixels: jax.Array, likelihood: str, gaussian_std: float
-) -> jax.Array:
+def reconstruction_nll(logits: jax.Array, pixels: jax.Array, likelihood: str, gaussian_std: float) -> jax.Array:
     """-log p(x|z) summed over pixels; x = pixels / 255 in [0, 1]."""
     target = pixels.astype(jnp.float32) / 255.0
     if likelihood == "bernoulli":
         nll = sigmoid_cross_entropy(logits, target)
     else:
         std = gaussian_std
-        nll = (
-            0.5 * jnp.square((jax.nn.sigmoid(logits) - target) / std)
-            + jnp.log(std)
-            + 0.5 * jnp.log(2 * jnp.pi)
-        )
+        nll = 0.5 * jnp.square((jax.nn.sigmoid(logits) - target) / std) + jnp.log(std) + 0.5 * jnp.log(2 * jnp.pi)
     return jnp.sum(nll, axis=(-3, -2, -1))
 
 

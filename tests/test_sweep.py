@@ -1,0 +1,47 @@
+"""`python -m experiments.sweep` in the smoke profile: every output file, --resume redoes nothing
+finished, and a directory holding another sweep is refused untouched."""
+
+from experiments import sweep
+
+METHODS = ("sac_state_vice_reset_free", "sac_state_true_resets")
+
+
+def args(out, *extra, seeds=2):
+    return [
+        "--seeds",
+        str(seeds),
+        "--tasks",
+        "valve",
+        "--methods",
+        *METHODS,
+        "--profile",
+        "smoke",
+        "--no-progress",
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+
+def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert sweep.main(args(out)) == 0
+    for method in METHODS:
+        for name in ("config.json", "metrics.jsonl", "metrics.csv", "summary.json", "checkpoints"):
+            assert (out / "valve" / method / name).exists(), (method, name)
+    assert (out / "valve" / METHODS[0] / "goal_examples.npz").exists()
+    # Both methods are Fig. 4 cells, and the reset-free one also gives Fig. 5.
+    for name in ("summary.md", "figures/fig4_valve.png", "figures/fig4_valve.md", "figures/fig5_valve.png"):
+        assert (out / name).exists(), name
+    capsys.readouterr()
+
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+    assert sweep.main(args(out, "--resume")) == 0
+    assert capsys.readouterr().out.count("done already") == 2
+    assert stamps == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+
+    assert sweep.main(args(out)) == 1
+    assert "pass --resume" in capsys.readouterr().err
+    assert sweep.main(args(out, "--resume", seeds=3)) == 1
+    assert "holds another sweep (differs in seeds)" in capsys.readouterr().err
+    assert stamps == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
