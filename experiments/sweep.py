@@ -91,7 +91,7 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
         )
         config = train.config_from_args(run_args)
         resume = run_dir.exists() and any(run_dir.iterdir())
-        summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress))
+        summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos))
         elapsed = time.perf_counter() - start
         print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
     from experiments import figures
@@ -113,10 +113,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", default="runs/sweep")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs per run (0: none)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.videos < 0:
+        parser.error(f"--videos must be >= 0, got {args.videos}")
     return args
 
 

@@ -25,6 +25,7 @@ import numpy as np
 
 import envs
 from envs import goals as goal_data
+from envs.video import write_video
 from experiments.profiles import PROFILES, RunConfig, make_run_config
 from r3l_jax import checkpoint, counters, methods, vae
 from r3l_jax import iteration as it
@@ -112,6 +113,24 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
     return state
 
 
+VIDEO_SIZE = 64
+
+
+def write_videos(run_dir: Path, iteration: it.Iteration, states: it.RunState, count: int, key: jax.Array) -> list[Path]:
+    """GIFs of seed 0's final task policy from the first `count` evaluation starts, rendered at
+    64x64 from the task's camera (whatever the policy observed), one control step per frame."""
+    starts = tuple(range(min(count, len(iteration.env.eval_starts))))
+    if not starts:
+        return []
+    first_seed = jax.tree.map(lambda x: x[0], states.train)
+    qpos = it.make_evaluation_trajectories(iteration, starts)(first_seed, key)
+    viewer = envs.load(iteration.config.task, physics="c", image_size=VIDEO_SIZE)
+    frames = np.asarray(jax.jit(jax.vmap(jax.vmap(viewer.render)))(qpos))  # [H + 1, starts, S, S, 3]
+    folder = run_dir / "videos"
+    folder.mkdir(exist_ok=True)
+    return [write_video(frames[:, i], folder / f"eval_start_{start}.gif", scale=2) for i, start in enumerate(starts)]
+
+
 def nonfinite_learner(metrics: dict) -> str | None:
     """The first learner metric flagging a non-finite value, named with the seed, or None."""
     for name, value in metrics.items():
@@ -130,7 +149,13 @@ def seed_means(metrics: dict) -> dict:
 
 
 def train(
-    config: RunConfig, seeds: int, run_dir: Path, resume: bool, goal_images: str | None, progress: bool = True
+    config: RunConfig,
+    seeds: int,
+    run_dir: Path,
+    resume: bool,
+    goal_images: str | None,
+    progress: bool = True,
+    videos: int = 3,
 ) -> dict:
     wanted = run_dict(config, seeds)
     prepare_run_dir(run_dir, wanted, resume)
@@ -202,6 +227,7 @@ def train(
         "eval_measure": np.asarray(last_eval["eval/measure"]).tolist(),
         "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
     }
+    write_videos(run_dir, iteration, states, videos, eval_key)
     (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -220,10 +246,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--program", choices=("cycle", "step"), help="one program per cycle (default) or per env step")
     parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs of the final policy (0: none)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.videos < 0:
+        parser.error(f"--videos must be >= 0, got {args.videos}")
     if args.reset_goal is not None:
         count = len(envs.TASKS[args.task].reset_goals)
         if not 0 <= args.reset_goal < count:
@@ -255,7 +284,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         config = config_from_args(args)
-        summary = train(config, args.seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress)
+        summary = train(
+            config, args.seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress, args.videos
+        )
     except (RunError, ValueError, goal_data.GoalImageError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -374,6 +374,26 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
     )
 
 
+def _policy_rollout(iteration: Iteration, env: envs.Env, train: ts.TrainState, key: jax.Array, starts: jax.Array):
+    """The task policy's mean action for H steps from each of `starts`: the final env states and
+    the qpos of every step, [H + 1, starts, nq]."""
+
+    def step(env_state, _):
+        obs = iteration.observe(env_state, train.vae)
+        action = sac.act(iteration.networks.sac, train.forward.sac, obs, key, deterministic=True)
+        next_state = jax.vmap(env.step)(env_state, action)
+        return next_state, next_state.physics.qpos
+
+    first = jax.vmap(env.reset_to)(jax.random.split(key, starts.shape[0]), starts)
+    final, qpos = jax.lax.scan(step, first, None, length=iteration.config.turn_length)
+    return final, jnp.concatenate([first.physics.qpos[None], qpos])
+
+
+def _evaluation_env(iteration: Iteration, num_envs: int) -> envs.Env:
+    config = iteration.config
+    return envs.load(config.task, physics=config.physics, num_envs=num_envs, image_size=iteration.env.config.image_size)
+
+
 def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, jax.Array], dict]:
     """`evaluate(states, key) -> {"eval/measure", "eval/success"}`, each [seeds, starts]: the task
     policy's mean action for H steps from every evaluation start of the task (the authors' protocol:
@@ -382,29 +402,25 @@ def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, j
     It runs on env copies of its own and never touches the training state's key, so turning
     evaluation on or off changes no training number.
     """
-    config = iteration.config
     starts = jnp.asarray(iteration.env.eval_starts)
-    env = envs.load(
-        config.task,
-        physics=config.physics,
-        num_envs=num_seeds * starts.shape[0],
-        image_size=iteration.env.config.image_size,
-    )
+    env = _evaluation_env(iteration, num_seeds * starts.shape[0])
 
-    def rollout(train: ts.TrainState, key: jax.Array) -> dict:
-        def step(env_state, _):
-            obs = iteration.observe(env_state, train.vae)
-            action = sac.act(iteration.networks.sac, train.forward.sac, obs, key, deterministic=True)
-            return jax.vmap(env.step)(env_state, action), None
-
-        first = jax.vmap(env.reset_to)(jax.random.split(key, starts.shape[0]), starts)
-        final, _ = jax.lax.scan(step, first, None, length=config.turn_length)
+    def measures(train: ts.TrainState, key: jax.Array) -> dict:
+        final, _ = _policy_rollout(iteration, env, train, key, starts)
         return {
             "eval/measure": final.metrics["eval_measure"],
             "eval/success": final.metrics["success"].astype(jnp.float32),
         }
 
-    return jax.jit(lambda states, key: jax.vmap(rollout, in_axes=(0, None))(states.train, key))
+    return jax.jit(lambda states, key: jax.vmap(measures, in_axes=(0, None))(states.train, key))
+
+
+def make_evaluation_trajectories(iteration: Iteration, start_indices: tuple[int, ...]) -> Callable:
+    """`trajectories(train_state_of_one_seed, key) -> qpos [H + 1, len(start_indices), nq]`: the
+    evaluation rollouts from the chosen starts, for videos."""
+    starts = jnp.asarray(iteration.env.eval_starts)[jnp.asarray(start_indices)]
+    env = _evaluation_env(iteration, len(start_indices))
+    return jax.jit(lambda train, key: _policy_rollout(iteration, env, train, key, starts)[1])
 
 
 def goal_observations(method: methods.Method, examples: dict[str, np.ndarray]) -> dict:

@@ -17,6 +17,8 @@ def args(out, *extra, seeds=2):
         "--profile",
         "smoke",
         "--no-progress",
+        "--videos",
+        "1",
         "--out",
         str(out),
         *extra,
@@ -30,6 +32,7 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
         for name in ("config.json", "metrics.jsonl", "metrics.csv", "summary.json", "checkpoints"):
             assert (out / "valve" / method / name).exists(), (method, name)
     assert (out / "valve" / METHODS[0] / "goal_examples.npz").exists()
+    assert (out / "valve" / METHODS[0] / "videos" / "eval_start_0.gif").exists()
     # Both methods are Fig. 4 cells, and the reset-free one also gives Fig. 5.
     for name in ("summary.md", "figures/fig4_valve.png", "figures/fig4_valve.md", "figures/fig5_valve.png"):
         assert (out / name).exists(), name

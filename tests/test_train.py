@@ -17,7 +17,19 @@ import pytest
 from experiments import train
 from r3l_jax import checkpoint
 
-ARGS = ["--task", "valve", "--method", "vice_vae", "--seeds", "2", "--profile", "smoke", "--no-progress"]
+ARGS = [
+    "--task",
+    "valve",
+    "--method",
+    "vice_vae",
+    "--seeds",
+    "2",
+    "--profile",
+    "smoke",
+    "--no-progress",
+    "--videos",
+    "0",
+]
 ROOT = Path(__file__).resolve().parents[1]
 
 
