@@ -52,7 +52,26 @@ def copy(tree):
     return jax.tree.map(jnp.copy, tree)
 
 
-@pytest.mark.parametrize("name", list(methods.METHODS))
+def _fields(method: methods.Method) -> tuple:
+    return (method.forward, method.second, method.observation, method.encoder, method.resets)
+
+
+# A method whose fields equal an earlier one's builds the same program (the Fig. 4 cells
+# sac_pixels_vice_reset_free and sac_pixels_true_reset_free are `vice` and `sac_true`); r3l_no_vae
+# runs in the program-cut test below.
+DISTINCT = [
+    m.name
+    for i, m in enumerate(methods.METHODS.values())
+    if m.name != "r3l_no_vae" and _fields(m) not in [_fields(n) for n in list(methods.METHODS.values())[:i]]
+]
+
+
+def test_only_exact_duplicates_are_skipped():
+    skipped = set(methods.METHODS) - set(DISTINCT) - {"r3l_no_vae"}
+    assert skipped == {"sac_pixels_vice_reset_free", "sac_pixels_true_reset_free"}
+
+
+@pytest.mark.parametrize("name", DISTINCT)
 def test_every_method_runs_with_finite_metrics(name, examples):
     iteration, state, goals = start(small_config(name, program="cycle"), examples)
     for _ in range(2):
@@ -84,6 +103,7 @@ def test_each_program_compiles_once_and_both_cuts_agree(examples, caplog):
         # The authors' layout: each policy keeps its own pool.
         for policy in (state.train.forward, state.train.perturb):
             assert np.all(np.asarray(policy.replay.num_segments) == 3)
+        assert all(np.all(np.isfinite(v)) for v in metrics.values())
         results[program] = state
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),

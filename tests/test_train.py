@@ -63,7 +63,7 @@ def checkpoint_arrays(run_dir: Path) -> list[np.ndarray]:
     ]
 
 
-def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
+def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, capsys):
     whole, broken = tmp_path / "whole", tmp_path / "broken"
     code, _, stderr = run_cli(whole, "--env-steps", "40")
     assert code == 0, stderr
@@ -85,16 +85,16 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
 
     # The same directory with another config is refused, naming the key, and nothing is touched.
     before = final_state(broken)
-    code, _, stderr = run_cli(broken, "--env-steps", "50", "--resume")
-    assert code == 1 and "env_steps: checkpoint 40, this run 50" in stderr
-    code, _, stderr = run_cli(broken, "--env-steps", "40")
-    assert code == 1 and "pass --resume" in stderr
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "50", "--resume"]) == 1
+    assert "env_steps: checkpoint 40, this run 50" in capsys.readouterr().err
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40"]) == 1
+    assert "pass --resume" in capsys.readouterr().err
     assert final_state(broken) == before
 
     # A damaged checkpoint is refused by name, not with a traceback.
     (broken / "checkpoints" / "40" / "manifest.json").write_text("{not json")
-    code, _, stderr = run_cli(broken, "--env-steps", "40", "--resume")
-    assert code == 1 and stderr.startswith("error:") and "Traceback" not in stderr, stderr
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 1
+    assert capsys.readouterr().err.startswith("error:")
 
 
 @pytest.mark.parametrize(
