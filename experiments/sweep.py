@@ -112,14 +112,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
     parser.add_argument("--out", default="runs/sweep")
     parser.add_argument("--resume", action="store_true")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs per run (0: none)")
-    parser.add_argument("--no-progress", action="store_true")
+    train.add_common_arguments(parser)
     args = parser.parse_args(argv)
-    if args.seeds < 1:
-        parser.error(f"--seeds must be >= 1, got {args.seeds}")
-    if args.videos < 0:
-        parser.error(f"--videos must be >= 0, got {args.videos}")
+    train.check_common_arguments(parser, args)
     return args
 
 

@@ -232,6 +232,20 @@ def train(
     return summary
 
 
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options a single run and a sweep share (besides --seeds, whose default differs)."""
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs of the final policy (0: none)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def check_common_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.videos < 0:
+        parser.error(f"--videos must be >= 0, got {args.videos}")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", required=True, choices=list(envs.TASKS))
@@ -245,14 +259,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--num-envs", type=int, help="environments per seed (default 1: one robot)")
     parser.add_argument("--program", choices=("cycle", "step"), help="one program per cycle (default) or per env step")
     parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs of the final policy (0: none)")
-    parser.add_argument("--no-progress", action="store_true")
+    add_common_arguments(parser)
     args = parser.parse_args(argv)
-    if args.seeds < 1:
-        parser.error(f"--seeds must be >= 1, got {args.seeds}")
-    if args.videos < 0:
-        parser.error(f"--videos must be >= 0, got {args.videos}")
+    check_common_arguments(parser, args)
     if args.reset_goal is not None:
         count = len(envs.TASKS[args.task].reset_goals)
         if not 0 <= args.reset_goal < count:

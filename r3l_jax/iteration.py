@@ -312,7 +312,7 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
 
     program = config.program
     seeds = jax.vmap
-    has_vice = any(role.extrinsic == "vice" for _, role in roles) and config.vice_steps > 0
+    has_vice = method.uses_vice and config.vice_steps > 0
 
     if program == "cycle":
 
