@@ -107,8 +107,14 @@ def measure(task: str, column: str, batch: int, min_time: float) -> dict:
     else:
         result = time_rollout(task, batch, steps, min_time)
     seconds = result["seconds_per_control_step"]
-    return {"task": task, "column": column, "batch": batch, **result,
-            "control_steps_per_s": batch / seconds, "latency_ms": 1e3 * seconds}
+    return {
+        "task": task,
+        "column": column,
+        "batch": batch,
+        **result,
+        "control_steps_per_s": batch / seconds,
+        "latency_ms": 1e3 * seconds,
+    }
 
 
 def main() -> None:
@@ -123,9 +129,13 @@ def main() -> None:
     if min(args.batch_sizes) < 1:
         parser.error("batch sizes must be >= 1")
 
-    machine = {"platform": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-               "host": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-               "options": str(envs.load("valve", image_size=None).config.options)}
+    machine = {
+        "platform": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "host": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "options": str(envs.load("valve", image_size=None).config.options),
+    }
     print(machine)
     print(f"{'task':<12} {'column':<12} {'batch':>6} {'steps/s':>12} {'latency ms':>11} {'compile s':>10}")
     results = []
@@ -137,8 +147,11 @@ def main() -> None:
                 r = measure(task, column, batch, args.min_time)
                 results.append(r)
                 compile_s = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
-                print(f"{task:<12} {column:<12} {batch:>6} {r['control_steps_per_s']:>12,.0f} "
-                      f"{r['latency_ms']:>11.3f} {compile_s:>10}", flush=True)
+                print(
+                    f"{task:<12} {column:<12} {batch:>6} {r['control_steps_per_s']:>12,.0f} "
+                    f"{r['latency_ms']:>11.3f} {compile_s:>10}",
+                    flush=True,
+                )
                 if args.out:  # after every cell, so a run cut short keeps what it measured
                     with open(args.out, "w") as f:
                         json.dump({"machine": machine, "results": results}, f, indent=2)

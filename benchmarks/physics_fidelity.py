@@ -122,16 +122,27 @@ def main() -> None:
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args()
     results = [evaluate(task, FAST, args.steps) for task in envs.TASKS]
-    header = ("task", "reference_spread", "deviation", "first_cycle_deviation", "first_cycle_tolerance",
-              "object_travel_reference", "object_travel_candidate", "max_penetration_m", "max_speed", "passed")
+    header = (
+        "task",
+        "reference_spread",
+        "deviation",
+        "first_cycle_deviation",
+        "first_cycle_tolerance",
+        "object_travel_reference",
+        "object_travel_candidate",
+        "max_penetration_m",
+        "max_speed",
+        "passed",
+    )
     print(f"FAST = {FAST}\nREFERENCE = {REFERENCE}\n{args.steps} control steps from every evaluation start")
     print(" | ".join(header))
     for r in results:
         print(" | ".join(f"{r[h]:.4f}" if isinstance(r[h], float) else str(r[h]) for h in header))
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"fast": str(FAST), "reference": str(REFERENCE), "steps": args.steps, "results": results}, f,
-                      indent=2)
+            json.dump(
+                {"fast": str(FAST), "reference": str(REFERENCE), "steps": args.steps, "results": results}, f, indent=2
+            )
 
 
 if __name__ == "__main__":

@@ -114,8 +114,9 @@ def _time_calls(call: Callable[[], object], min_seconds: float) -> float:
     return min(durations)
 
 
-def time_jax(render: Callable, poses, size: int, supersample: int, batch: int, max_rays_per_chunk: int,
-             min_seconds: float) -> dict:
+def time_jax(
+    render: Callable, poses, size: int, supersample: int, batch: int, max_rays_per_chunk: int, min_seconds: float
+) -> dict:
     rays_per_frame = (size * supersample) ** 2
     batched = _batched(render, rays_per_frame, batch, max_rays_per_chunk)
     index = np.arange(batch) % len(poses[0])
@@ -139,7 +140,10 @@ def opengl_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int, supersa
     free_camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     free_camera.lookat[:] = camera.lookat
     free_camera.distance, free_camera.azimuth, free_camera.elevation = (
-        camera.distance, camera.azimuth, camera.elevation)
+        camera.distance,
+        camera.azimuth,
+        camera.elevation,
+    )
     mj_model.vis.global_.fovy = camera.fovy
 
     def render(geom_xpos, geom_xmat):
@@ -159,12 +163,19 @@ def time_opengl(render: Callable, poses, batch: int, min_seconds: float) -> dict
             render(poses[0][i % len(poses[0])], poses[1][i % len(poses[0])])
 
     render_frames()
-    return {"frames_per_s": frames / _time_calls(render_frames, min_seconds), "compile_s": 0.0,
-            "frames_timed": frames}
+    return {"frames_per_s": frames / _time_calls(render_frames, min_seconds), "compile_s": 0.0, "frames_timed": frames}
 
 
-def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_seconds: float,
-        with_opengl: bool, out: str | None = None) -> dict:
+def run(
+    scene: str,
+    batches,
+    sizes,
+    supersamples,
+    max_rays_per_chunk: int,
+    min_seconds: float,
+    with_opengl: bool,
+    out: str | None = None,
+) -> dict:
     """Times every row; with ``out``, the rows so far are written there after each one (a run
     cut short still leaves its numbers)."""
     mj_model, camera = load_scene(scene)
@@ -181,14 +192,21 @@ def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_s
 
     for size in sizes:
         for supersample in supersamples:
-            setting = {"size": size, "supersample": supersample, "rays_per_pixel": supersample ** 2}
-            methods = {"jax_raycast": make_renderer(mj_model, camera, size, supersample),
-                       "mjx_ray": make_mjx_ray_renderer(mj_model, camera, size, supersample)}
+            setting = {"size": size, "supersample": supersample, "rays_per_pixel": supersample**2}
+            methods = {
+                "jax_raycast": make_renderer(mj_model, camera, size, supersample),
+                "mjx_ray": make_mjx_ray_renderer(mj_model, camera, size, supersample),
+            }
             for method, render in methods.items():
                 for batch in batches:
-                    record({"method": method, **setting, "batch": batch,
-                            **time_jax(render, poses, size, supersample, batch, max_rays_per_chunk,
-                                       min_seconds)})
+                    record(
+                        {
+                            "method": method,
+                            **setting,
+                            "batch": batch,
+                            **time_jax(render, poses, size, supersample, batch, max_rays_per_chunk, min_seconds),
+                        }
+                    )
             if not (with_opengl and on_cpu):
                 continue
             gl, reason = opengl_renderer(mj_model, camera, size, supersample)
@@ -199,36 +217,54 @@ def run(scene: str, batches, sizes, supersamples, max_rays_per_chunk: int, min_s
                 continue
             gl_context, render = gl
             for batch in batches:
-                record({"method": "opengl", **setting, "batch": batch,
-                        **time_opengl(render, poses, batch, min_seconds)})
+                record(
+                    {"method": "opengl", **setting, "batch": batch, **time_opengl(render, poses, batch, min_seconds)}
+                )
             gl_context.close()
     if with_opengl and not on_cpu:
         notes.append("opengl skipped: measured on CPU runs only")
-    return {"scene": scene, "ngeom": mj_model.ngeom, "device": str(jax.devices()[0].device_kind),
-            "backend": jax.default_backend(), "jax": jax.__version__, "mujoco": mujoco.__version__,
-            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "max_rays_per_chunk": max_rays_per_chunk, "rows": rows, "notes": notes,
-            "speedups": speedups(rows)}
+    return {
+        "scene": scene,
+        "ngeom": mj_model.ngeom,
+        "device": str(jax.devices()[0].device_kind),
+        "backend": jax.default_backend(),
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "max_rays_per_chunk": max_rays_per_chunk,
+        "rows": rows,
+        "notes": notes,
+        "speedups": speedups(rows),
+    }
 
 
 def speedups(rows: list[dict]) -> list[dict]:
     """jax_raycast frames/s over each other method's, at equal size, rays per pixel and batch."""
-    ours = {(r["size"], r["supersample"], r["batch"]): r["frames_per_s"] for r in rows
-            if r["method"] == "jax_raycast"}
-    return [{"versus": r["method"], "size": r["size"], "supersample": r["supersample"], "batch": r["batch"],
-             "speedup": ours[r["size"], r["supersample"], r["batch"]] / r["frames_per_s"]}
-            for r in rows if r["method"] != "jax_raycast"]
+    ours = {(r["size"], r["supersample"], r["batch"]): r["frames_per_s"] for r in rows if r["method"] == "jax_raycast"}
+    return [
+        {
+            "versus": r["method"],
+            "size": r["size"],
+            "supersample": r["supersample"],
+            "batch": r["batch"],
+            "speedup": ours[r["size"], r["supersample"], r["batch"]] / r["frames_per_s"],
+        }
+        for r in rows
+        if r["method"] != "jax_raycast"
+    ]
 
 
 def _format_row(row: dict) -> str:
-    return (f"{row['method']:>12} {row['size']:>3}px {row['rays_per_pixel']:>2} rays/px  B={row['batch']:<5}"
-            f" {row['frames_per_s']:>12,.0f} frames/s  (compile {row['compile_s']:.1f} s)")
+    return (
+        f"{row['method']:>12} {row['size']:>3}px {row['rays_per_pixel']:>2} rays/px  B={row['batch']:<5}"
+        f" {row['frames_per_s']:>12,.0f} frames/s  (compile {row['compile_s']:.1f} s)"
+    )
 
 
 def table(report: dict) -> str:
     """Markdown table: frames/s per method, and our speed-up over each other method."""
-    by_key = {(r["method"], r["size"], r["supersample"], r["batch"]): r["frames_per_s"]
-              for r in report["rows"]}
+    by_key = {(r["method"], r["size"], r["supersample"], r["batch"]): r["frames_per_s"] for r in report["rows"]}
     methods = sorted({r["method"] for r in report["rows"]}, key=["jax_raycast", "mjx_ray", "opengl"].index)
     others = [m for m in methods if m != "jax_raycast"]
     header = ["size", "rays/px", "batch", *[f"{m} fps" for m in methods], *[f"x {m}" for m in others]]
@@ -237,9 +273,19 @@ def table(report: dict) -> str:
         fps = [by_key.get((m, size, supersample, batch)) for m in methods]
         ours = by_key[("jax_raycast", size, supersample, batch)]
         ratios = [by_key.get((m, size, supersample, batch)) for m in others]
-        lines.append("| " + " | ".join([f"{size}", f"{supersample ** 2}", f"{batch}",
-                                        *[f"{f:,.0f}" if f else "-" for f in fps],
-                                        *[f"{ours / r:.1f}" if r else "-" for r in ratios]]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    f"{size}",
+                    f"{supersample**2}",
+                    f"{batch}",
+                    *[f"{f:,.0f}" if f else "-" for f in fps],
+                    *[f"{ours / r:.1f}" if r else "-" for r in ratios],
+                ]
+            )
+            + " |"
+        )
     return "\n".join(lines)
 
 
@@ -247,8 +293,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", help="write the JSON report here")
     parser.add_argument("--quick", action="store_true", help=f"batches {QUICK_BATCHES} instead of {BATCHES}")
-    parser.add_argument("--scene", default="envs.render_check:dclaw_like",
-                        help="MODULE:FUNCTION returning (MjModel, Camera)")
+    parser.add_argument(
+        "--scene", default="envs.render_check:dclaw_like", help="MODULE:FUNCTION returning (MjModel, Camera)"
+    )
     parser.add_argument("--sizes", type=int, nargs="+", default=SIZES)
     parser.add_argument("--supersamples", type=int, nargs="+", default=SUPERSAMPLES)
     parser.add_argument("--batches", type=int, nargs="+", help="override the batch sizes")
@@ -257,8 +304,16 @@ def main() -> None:
     parser.add_argument("--no-opengl", action="store_true")
     args = parser.parse_args()
     batches = args.batches or (QUICK_BATCHES if args.quick else BATCHES)
-    report = run(args.scene, batches, args.sizes, args.supersamples, args.max_rays_per_chunk,
-                 args.min_seconds, not args.no_opengl, args.out)
+    report = run(
+        args.scene,
+        batches,
+        args.sizes,
+        args.supersamples,
+        args.max_rays_per_chunk,
+        args.min_seconds,
+        not args.no_opengl,
+        args.out,
+    )
     print(table(report))
     for note in report["notes"]:
         print(note)

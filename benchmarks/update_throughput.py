@@ -8,7 +8,9 @@ against N repeated jitted calls: XLA:CPU runs convolutions inside a rolled loop 
 
 Cases: SAC on pixels (conv encoder trained end to end), on the VAE's latents, on a state vector;
 one VICE, RND and VAE step; and the task policy's whole per-step update of R3L (replay sample, VICE
-reward, RND step, running scales, SAC step), with and without the frozen VAE. Every case with convs
+reward, RND step, running scales, SAC step), with the frozen VAE's latents stored in replay (as the
+iteration does) and without a VAE; and two parts of that update alone: the VICE reward (classifier
+forward on one batch) and the replay sample. Every case with convs
 runs once per `--conv-impls` (`Config.conv_impl`), named e.g. `sac_pixels[lax]`, all from the same
 initial state; `--cases sac_pixels` selects each impl, `--cases sac_pixels[lax]` one. All numbers of
 one run come from one machine, side by side. The JSON is rewritten after every case, so a run cut
@@ -28,6 +30,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from benchmarks.kernel_profile import format_kernels, top_kernels
 from r3l_jax import rnd, sac, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, ConvImpl, latent_obs_spec, pixel_obs_spec, state_obs_spec
@@ -56,8 +59,12 @@ def make_case(name: str, init: Callable, step: Callable) -> Case:
     return Case(name, jax.jit(init), jax.jit(jax.vmap(init)), step)
 
 
-def random_observation(spec, key, batch):
-    obs = example_observation(spec, (batch,))
+def random_observation(like, key, batch):
+    """Random values shaped and typed as `like` (an ObsSpec, or one step's observation dict)."""
+    if isinstance(like, dict):
+        obs = {name: jnp.zeros((batch,) + x.shape, x.dtype) for name, x in like.items()}
+    else:
+        obs = example_observation(like, (batch,))
     for name in obs:
         key, sub = jax.random.split(key)
         if obs[name].dtype == jnp.uint8:
@@ -103,9 +110,7 @@ def rnd_case(name: str, config: Config) -> Case:
 
     def init(key):
         k_state, k_obs = jax.random.split(key)
-        return rnd.init(networks, config, k_state), random_observation(
-            config.rnd_obs, k_obs, config.rnd.batch_size
-        )
+        return rnd.init(networks, config, k_state), random_observation(config.rnd_obs, k_obs, config.rnd.batch_size)
 
     return make_case(name, init, lambda state, obs, key: update(state, obs)[0])
 
@@ -116,17 +121,17 @@ def vae_case(name: str, config: Config) -> Case:
 
     def init(key):
         k_state, k_obs = jax.random.split(key)
-        return vae.init(networks, k_state), random_observation(config.obs, k_obs, config.vae.batch_size)[
-            "pixels"
-        ]
+        return vae.init(networks, k_state), random_observation(config.obs, k_obs, config.vae.batch_size)["pixels"]
 
     return make_case(name, init, lambda state, pixels, key: update(state, pixels, key)[0])
 
 
-def policy_update_case(name: str, config: Config, with_vae: bool) -> Case:
-    """R3L's forward policy: sample, VICE reward, RND step, scales, SAC step (Algorithm 1, k = 0)."""
-    networks = ts.make_networks(config, with_vae=with_vae)
+def filled_replay(config: Config, key: jax.Array, with_latent: bool):
+    """(replay, state): 20 segments of 50 steps of random observations, as the iteration stores them
+    (pixels and proprioception, plus the frozen VAE's latents when SAC reads latents)."""
     one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
+    if with_latent:
+        one_step["latent"] = jnp.zeros(config.vae.latent_dim)
     segment_length, segments = 50, 20
     replay = make_replay(
         one_step,
@@ -134,19 +139,59 @@ def policy_update_case(name: str, config: Config, with_vae: bool) -> Case:
         capacity=segment_length * segments,
         segment_length=segment_length,
     )
+    buffer = replay.init()
+    for k in jax.random.split(key, segments):
+        obs = jax.tree.map(lambda x: x[:, None], random_observation(one_step, k, segment_length + 1))
+        buffer = replay.add(buffer, obs, {"action": jnp.zeros((segment_length, 1, config.action_dim))})
+    return replay, buffer
+
+
+def policy_update_case(name: str, config: Config, with_latent: bool) -> Case:
+    """R3L's forward policy as the iteration runs it: sample, VICE reward, RND step, scales, SAC
+    step (Algorithm 1, k = 0). With `with_latent`, SAC reads the latents stored in replay."""
+    networks = ts.make_networks(config, with_vae=False)
+    replay, _ = filled_replay(config, jax.random.key(0), with_latent)
     update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
 
     def init(key):
-        k_state, k_vae, k_obs = jax.random.split(key, 3)
-        vae_state = vae.init(networks.vae, k_vae) if with_vae else None
-        state = ts.make_train_state(networks, config, replay, k_state, perturb=None, vae_state=vae_state)
-        buffer = state.forward.replay
-        for k in jax.random.split(k_obs, segments):
-            obs = jax.tree.map(lambda x: x[:, None], random_observation(config.obs, k, segment_length + 1))
-            buffer = replay.add(buffer, obs, {"action": jnp.zeros((segment_length, 1, config.action_dim))})
-        return state.forward.replace(replay=buffer), None if vae_state is None else vae_state.params
+        k_state, k_obs = jax.random.split(key)
+        state = ts.make_train_state(networks, config, replay, k_state, perturb=None, vae_state=None)
+        return state.forward.replace(replay=filled_replay(config, k_obs, with_latent)[1]), None
 
-    return make_case(name, init, lambda policy, vae_params, key: update(policy, key, vae_params)[0])
+    return make_case(name, init, lambda policy, _, key: update(policy, key)[0])
+
+
+def vice_reward_case(name: str, config: Config) -> Case:
+    """The classifier's forward pass on one SAC batch: the VICE part of every policy update."""
+    networks = vice.make_networks(config)
+    reward = vice.make_reward(networks, config)
+
+    def init(key):
+        k_state, k_obs = jax.random.split(key)
+        return (vice.init(networks, config, k_state), jnp.zeros(())), random_observation(
+            config.obs, k_obs, config.sac.batch_size
+        )
+
+    def step(carry, obs, key):
+        state, total = carry
+        return state, total + jnp.mean(reward(state.params, obs))
+
+    return make_case(name, init, step)
+
+
+def replay_sample_case(name: str, config: Config) -> Case:
+    """One SAC batch drawn from a replay of pixel observations (the gather of every policy update)."""
+    replay, _ = filled_replay(config, jax.random.key(0), with_latent=False)
+
+    def init(key):
+        return (filled_replay(config, key, with_latent=False)[1], jnp.zeros(())), None
+
+    def step(carry, _, key):
+        buffer, total = carry
+        batch = replay.sample(buffer, key, config.sac.batch_size)
+        return buffer, total + jnp.mean(batch["obs"]["pixels"][..., 0].astype(jnp.float32))
+
+    return make_case(name, init, step)
 
 
 def conv_variants(name: str, build: Callable[[str, Config], Case], config: Config, impls) -> list[Case]:
@@ -162,18 +207,20 @@ def make_cases(config: Config, conv_impls: tuple[ConvImpl, ...] = CONV_IMPLS) ->
     )
     state_only = dataclasses.replace(config, obs=state_obs_spec(STATE_DIM))
 
-    def policy_update(with_vae):
-        return lambda name, config: policy_update_case(name, config, with_vae)
+    def policy_update(with_latent):
+        return lambda name, config: policy_update_case(name, config, with_latent)
 
     return [
         *conv_variants("sac_pixels", sac_case, config, conv_impls),
         sac_case("sac_latent", latent),
         sac_case("sac_state", state_only),
         *conv_variants("vice", vice_case, config, conv_impls),
+        *conv_variants("vice_reward", vice_reward_case, config, conv_impls),
         *conv_variants("rnd", rnd_case, config, conv_impls),
         *conv_variants("vae", vae_case, config, conv_impls),
         *conv_variants("r3l_forward_update", policy_update(True), latent, conv_impls),
         *conv_variants("r3l_no_vae_forward_update", policy_update(False), config, conv_impls),
+        replay_sample_case("replay_sample", config),
     ]
 
 
@@ -238,15 +285,26 @@ def measure(case: Case, *, seeds: int, calls: int, scan_length: int | None, min_
     for (label, unroll), key in zip(variants, jax.random.split(key_scan, len(variants)), strict=True):
 
         def scanned(carry, data, unroll=unroll):
-            return jax.lax.scan(
-                lambda c, _: (advance(c, data), None), carry, length=scan_length, unroll=unroll
-            )[0]
+            return jax.lax.scan(lambda c, _: (advance(c, data), None), carry, length=scan_length, unroll=unroll)[0]
 
         state, data = case.init(key)
         first, per_call, _ = time_loop(jax.jit(scanned, donate_argnums=0), (state, key), data, 1, min_seconds)
         result.update({f"{label}_compile_s": first, f"{label}_steps_per_s": scan_length / per_call})
     result["scan_length"] = scan_length
     return result
+
+
+def profile_seeds(case: Case, seeds: int, top: int) -> list[tuple[str, float, float]]:
+    """The largest kernels of one call of `seeds` vmapped updates (see `kernel_profile`)."""
+    keys = jax.random.split(jax.random.key(1), seeds)
+    states, data = case.init_seeds(keys)
+    many = jax.jit(jax.vmap(chained(case.step)), donate_argnums=0)
+    holder = {"carry": (states, keys)}
+
+    def run():
+        holder["carry"] = jax.block_until_ready(many(holder["carry"], data))
+
+    return top_kernels(run, calls=10, top=top)
 
 
 def write_json(path: str, summary: dict) -> None:
@@ -283,6 +341,7 @@ def main() -> None:
     parser.add_argument("--conv-impls", nargs="+", default=list(CONV_IMPLS), choices=CONV_IMPLS)
     parser.add_argument("--no-scan", action="store_true", help="skip the scan columns (the unrolled compile is long)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="timing of each column lasts at least this")
+    parser.add_argument("--kernels", type=int, default=0, help="print each case's N largest kernels (seeds vmapped)")
     args = parser.parse_args()
     calls, scan_length = (4, 5) if args.quick else (20, 20)
     config = Config(obs=pixel_obs_spec(32))
@@ -333,6 +392,10 @@ def main() -> None:
             r["compile_s"],
         )
         print(ROW.format(case.name, *map(fmt, timings)), flush=True)
+        if args.kernels:
+            kernels = profile_seeds(case, args.seeds, args.kernels)
+            r["kernels"] = [{"name": n, "us_per_call": us, "launches_per_call": c} for n, us, c in kernels]
+            print(format_kernels(kernels), flush=True)
         write_json(args.out, summary)
     print_versus_lax(cases, results, args.seeds)
 
