@@ -2,9 +2,19 @@
 
 Profiles:
 - `paper`: the paper's hyper-parameters (Appendix B, bold values) and the authors' H, replay and
-  VAE sizes; meant for an accelerator.
-- `cpu`: smaller networks and batches and a short run, so a 2-core CPU finishes in hours; every
-  change from `paper` is in `_CPU_LEARNER` and `_STEPS`.
+  VAE sizes; meant for an accelerator. Step budgets (`_STEPS`): the authors' configs allowed up to
+  4 M env steps per run (facts section 4.10) but their run lengths are not published; 1 M for the
+  two fixed-base tasks and 2 M for the free object (the task the paper calls hardest, Fig. 4) are
+  a quarter and a half of that cap.
+- `cpu`: what a 2-core CPU can run for the valve's five Fig. 7 methods with 10 seeds in under 3
+  hours (measured: `benchmarks.train_throughput --profile cpu --seeds 10`). Every change from
+  `paper`: 16x16 images instead of 32x32 (a quarter of the render and conv work; the valve's angle,
+  the beads and the object's pose stay legible, see `envs.show`), conv trunks of 16 filters instead
+  of 64, MLPs of 256 units instead of 512, SAC and RND batches of 128 and VICE's of 64, a 100 K
+  replay, a VAE of 32 filters pretrained for 2,000 steps on 2,000 images, and 10 K env steps per
+  seed (20 K for the free object). The comparison between methods keeps its structure (the same
+  learners, rewards, alternation and evaluation), but 10 K steps is about 1 % of a paper run:
+  methods that need the paper's budget to separate may not separate here.
 - `smoke`: toy sizes that run in seconds, for tests; never for results.
 """
 
@@ -16,6 +26,7 @@ from r3l_jax.config import Config, tiny
 from r3l_jax.iteration import IterationConfig, default_learner
 
 PROFILES = ("paper", "cpu", "smoke")
+CPU_IMAGE_SIZE = 16  # the valve's angle, each bead and the object's pose stay legible (envs.show)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,17 +50,18 @@ class RunConfig:
 # their actual run lengths are not published.
 _STEPS = {
     "paper": {"valve": 1_000_000, "beads": 1_000_000, "free_object": 2_000_000},
-    "cpu": {"valve": 20_000, "beads": 20_000, "free_object": 40_000},
+    "cpu": {"valve": 10_000, "beads": 10_000, "free_object": 20_000},
 }
 
 
 def _cpu_learner(task: str) -> Config:
     base = default_learner(task)
+    convs = (16, 16, 16)
     return dataclasses.replace(
         base,
-        sac=dataclasses.replace(base.sac, conv_filters=(32, 32, 32), hidden=(256, 256), batch_size=128),
-        vice=dataclasses.replace(base.vice, conv_filters=(32, 32, 32), hidden=(256,), batch_size=64),
-        rnd=dataclasses.replace(base.rnd, conv_filters=(16, 32, 32), hidden=(256,), embedding_dim=128, batch_size=128),
+        sac=dataclasses.replace(base.sac, conv_filters=convs, hidden=(256, 256), batch_size=128),
+        vice=dataclasses.replace(base.vice, conv_filters=convs, hidden=(256,), batch_size=64),
+        rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(256,), embedding_dim=64, batch_size=128),
         vae=dataclasses.replace(base.vae, conv_filters=(32, 32, 32), deconv_filters=(32, 32, 32), batch_size=128),
     )
 
@@ -73,8 +85,9 @@ def make_run_config(profile: str, task: str, method: str, **iteration_overrides)
         )
     learner = default_learner(task) if profile == "paper" else _cpu_learner(task)
     replay = 500_000 if profile == "paper" else 100_000
+    image = {} if profile == "paper" else {"image_size": CPU_IMAGE_SIZE}
     iteration = IterationConfig(
-        task=task, method=method, learner=learner, replay_capacity=replay, **iteration_overrides
+        task=task, method=method, learner=learner, replay_capacity=replay, **(image | iteration_overrides)
     )
     steps = _STEPS[profile][task]
     vae = (

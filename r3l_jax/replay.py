@@ -128,11 +128,15 @@ class Replay:
     def sample(self, state: ReplayState, key: jax.Array, batch_size: int) -> dict:
         """A batch {'obs', 'next_obs', **transitions}, leaves [batch_size, ...], uniform over transitions."""
         segment, step, env = self.sample_indices(state, key, batch_size)
-        return {
+        batch = {
             "obs": jax.tree.map(lambda x: x[segment, step, env], state.observations),
             "next_obs": jax.tree.map(lambda x: x[segment, step + 1, env], state.observations),
             **jax.tree.map(lambda x: x[segment, step, env], state.transitions),
         }
+        # The batch is materialised once: left free, XLA:GPU fused the index draws and the gather
+        # into the patch extraction of every conv that reads the images, recomputing them per
+        # patch element (one such fusion took 95 % of R3L's 10-seed policy update on an H100).
+        return jax.lax.optimization_barrier(batch)
 
 
 def make_replay(
