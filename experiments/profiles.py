@@ -10,11 +10,14 @@ Profiles:
   hours (measured: `benchmarks.train_throughput --profile cpu --seeds 10`). Every change from
   `paper`: 16x16 images instead of 32x32 (a quarter of the render and conv work; the valve's angle,
   the beads and the object's pose stay legible, see `envs.show`), conv trunks of 16 filters instead
-  of 64, MLPs of 256 units instead of 512, SAC and RND batches of 128 and VICE's of 64, a 100 K
-  replay, a VAE of 32 filters pretrained for 2,000 steps on 2,000 images, and 10 K env steps per
-  seed (20 K for the free object). The comparison between methods keeps its structure (the same
-  learners, rewards, alternation and evaluation), but 10 K steps is about 1 % of a paper run:
-  methods that need the paper's budget to separate may not separate here.
+  of 64, MLPs of 128 units instead of 512, a SAC batch of 128 and VICE and RND batches of 64, a
+  100 K replay, a VAE of 32 filters pretrained for 2,000 steps on 2,000 images, and 15 K env steps
+  per seed (30 K for the free object). On a 2-core CPU the SAC MLPs, not the convs, were the
+  largest cost (16 ms per seed-update at 256 units), hence the narrower MLPs. The comparison keeps
+  its structure (the same learners, rewards, alternation and evaluation), but 15 K steps is 1.5 %
+  of a paper run: SAC from the valve's state with the true reward and episodic resets needs about
+  25 K steps to succeed from most starts, so methods that need the paper's budget to separate
+  will not separate here.
 - `smoke`: toy sizes that run in seconds, for tests; never for results.
 """
 
@@ -50,7 +53,7 @@ class RunConfig:
 # their actual run lengths are not published.
 _STEPS = {
     "paper": {"valve": 1_000_000, "beads": 1_000_000, "free_object": 2_000_000},
-    "cpu": {"valve": 10_000, "beads": 10_000, "free_object": 20_000},
+    "cpu": {"valve": 15_000, "beads": 15_000, "free_object": 30_000},
 }
 
 
@@ -59,9 +62,9 @@ def _cpu_learner(task: str) -> Config:
     convs = (16, 16, 16)
     return dataclasses.replace(
         base,
-        sac=dataclasses.replace(base.sac, conv_filters=convs, hidden=(256, 256), batch_size=128),
-        vice=dataclasses.replace(base.vice, conv_filters=convs, hidden=(256,), batch_size=64),
-        rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(256,), embedding_dim=64, batch_size=128),
+        sac=dataclasses.replace(base.sac, conv_filters=convs, hidden=(128, 128), batch_size=128),
+        vice=dataclasses.replace(base.vice, conv_filters=convs, hidden=(128,), batch_size=64),
+        rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(128,), embedding_dim=64, batch_size=64),
         vae=dataclasses.replace(base.vae, conv_filters=(32, 32, 32), deconv_filters=(32, 32, 32), batch_size=128),
     )
 
