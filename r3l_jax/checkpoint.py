@@ -8,6 +8,11 @@ leaves either the complete new checkpoint or none, and `latest_step` never sees 
 The state is stored as a flat dict of its leaves, and typed PRNG keys as their raw `key_data`, so
 nothing depends on how a given orbax version treats custom pytree nodes, `None` or key dtypes; the
 structure comes back from `like` at restore. One writer per run directory is assumed.
+
+Sharded states (`r3l_jax.sharding`) are saved shard by shard and restored onto the shardings of
+`like`. In a multi-process run every process calls `save` and `restore` (orbax writes and reads
+each process's shards on a filesystem all of them see); process 0 alone makes, renames and
+deletes the directories, and the others wait for it at barriers.
 """
 
 from __future__ import annotations
@@ -24,6 +29,9 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
+
+from r3l_jax import sharding
 
 CHECKPOINTS = "checkpoints"
 STATE = "state"
@@ -136,9 +144,11 @@ def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
         raise ValueError(f"step must be >= 0, got {step}")
     config_json = json.loads(json.dumps(config))  # fails early on a config that JSON cannot hold
     root = _checkpoints_dir(run_dir)
-    root.mkdir(parents=True, exist_ok=True)
-    for stale in root.glob(PARTIAL_PREFIX + "*"):
-        shutil.rmtree(stale, ignore_errors=True)
+    writer = sharding.is_writer()
+    if writer:
+        root.mkdir(parents=True, exist_ok=True)
+        for stale in root.glob(PARTIAL_PREFIX + "*"):
+            shutil.rmtree(stale, ignore_errors=True)
 
     flat, _ = jax.tree_util.tree_flatten_with_path(state)
     paths_and_leaves = [(jax.tree_util.keystr(p), _as_array(x)) for p, x in flat]
@@ -155,20 +165,37 @@ def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
         for i, (_, leaf) in enumerate(paths_and_leaves)
     }
 
-    partial = root / f"{PARTIAL_PREFIX}{step}-{uuid.uuid4().hex[:8]}"
-    partial.mkdir()
+    partial = root / f"{PARTIAL_PREFIX}{step}-{_shared_token()}"
+    if writer:
+        partial.mkdir()
+    sharding.barrier(f"checkpoint {step}: partial directory made")
     try:
         if arrays:  # orbax refuses an empty tree; a state without leaves is all in the manifest
             with ocp.StandardCheckpointer() as checkpointer:
                 checkpointer.save(partial / STATE, arrays)
                 checkpointer.wait_until_finished()
-        _write_json(partial / CONFIG_FILE, config_json)
-        _write_json(partial / MANIFEST_FILE, manifest)
+        if writer:
+            _write_json(partial / CONFIG_FILE, config_json)
+            _write_json(partial / MANIFEST_FILE, manifest)
     except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
+        if writer:
+            shutil.rmtree(partial, ignore_errors=True)
         raise
 
     final = root / str(step)
+    if writer:
+        _commit(root, partial, final, step, keep, run_dir)
+    sharding.barrier(f"checkpoint {step}: committed")
+    return final
+
+
+def _shared_token() -> str:
+    """A fresh name suffix, the same on every process (process 0's)."""
+    return f"{int(multihost_utils.broadcast_one_to_all(np.uint32(uuid.uuid4().int % 2**32))):08x}"
+
+
+def _commit(root: Path, partial: Path, final: Path, step: int, keep: int, run_dir) -> None:
+    """Rename `partial` to `final` (the commit), then drop all but the newest `keep` checkpoints."""
     replaced = None
     if final.exists():
         replaced = root / f"{PARTIAL_PREFIX}{step}-replaced-{uuid.uuid4().hex[:8]}"
@@ -181,7 +208,6 @@ def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
     others = [s for s in complete_steps(run_dir) if s != step]
     for old in others[: max(0, len(others) - (keep - 1))]:
         shutil.rmtree(root / str(old), ignore_errors=True)
-    return final
 
 
 def _leaf_name(i: int) -> str:
@@ -257,11 +283,18 @@ def _structure_errors(stored: list[dict], expected: list[dict]) -> list[str]:
     ]
 
 
+def _target_sharding(like_leaf) -> jax.sharding.Sharding:
+    """The `like` leaf's sharding when it has one; a key's only if named, since its data has one more
+    axis than the key (a named sharding leaves trailing axes whole)."""
+    sharding = getattr(like_leaf, "sharding", None)
+    if sharding is None or (_is_key(like_leaf) and not isinstance(sharding, jax.sharding.NamedSharding)):
+        return jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return sharding
+
+
 def _target(entry: dict, like_leaf) -> jax.ShapeDtypeStruct:
-    """What orbax should read for one leaf: key data for keys; the `like` leaf's sharding when it has one."""
-    sharding = getattr(like_leaf, "sharding", None) if not _is_key(like_leaf) else None
-    if sharding is None:
-        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    """What orbax should read for one leaf: key data for keys, placed as `_target_sharding` says."""
+    sharding = _target_sharding(like_leaf)
     if "key_impl" in entry:
         data = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0, impl=entry["key_impl"])))
         return jax.ShapeDtypeStruct(tuple(entry["shape"]) + data.shape, data.dtype, sharding=sharding)

@@ -1,6 +1,7 @@
 """R3L's collect-and-update cycle (Algorithm 1 of the paper) as pure functions of one run state.
 
-One call of the cycle, for every seed at once (`jax.vmap`):
+One call of the cycle, for every seed at once (`jax.vmap`, each device mapping its own seeds:
+`r3l_jax.sharding`):
 
     for each policy of the method (the task policy pi_0, then the second policy pi_1 if any):
         H env steps with that policy, each followed by `updates_per_step` updates of that policy
@@ -38,9 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh
 
 import envs
-from r3l_jax import counters, methods, sac, vae, vice
+from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, state_obs_spec
 from r3l_jax.replay import Replay, make_replay
@@ -136,9 +138,11 @@ class GoalExamples:
 
 class Iteration(NamedTuple):
     """The built program. `init(key, vae_state)` and `cycle(states, goals)` take and return
-    seed-batched states; `cycle` donates its input."""
+    seed-batched states, each device of `mesh` holding its own seeds (`r3l_jax.sharding`); `cycle`
+    donates its input."""
 
     config: IterationConfig
+    mesh: Mesh
     learner: Config
     env: envs.Env
     networks: ts.Networks
@@ -163,13 +167,19 @@ def _prefixed(prefix: str, metrics: dict) -> dict:
     return {f"{prefix}/{name}": value for name, value in metrics.items()}
 
 
-def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | None = None) -> Iteration:
-    """Build the env, the learners and the seed-batched, jitted cycle for `config`."""
+def make_iteration(
+    config: IterationConfig, num_seeds: int, memory_bytes: int | None = None, mesh: Mesh | None = None
+) -> Iteration:
+    """Build the env, the learners and the seed-batched, jitted cycle for `config`, its seeds spread
+    over `mesh` (default: `sharding.seed_mesh(num_seeds)`, every visible device that fits)."""
     method = config.method_spec
+    mesh = sharding.seed_mesh(num_seeds) if mesh is None else mesh
+    # Each device steps, stores and sizes the buffers of its own seeds only.
+    seeds_per_device = sharding.seeds_per_device(num_seeds, mesh)
     env = envs.load(
         config.task,
         physics=config.physics,
-        num_envs=num_seeds * config.num_envs,
+        num_envs=seeds_per_device * config.num_envs,
         image_size=config.image_size if method.observation == "pixels" else None,
     )
     learner = learner_config(config, env.state_obs_size)
@@ -204,7 +214,7 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
         capacity=config.replay_capacity,
         segment_length=H,
         num_envs=E,
-        num_seeds=num_seeds * (1 if config.shared_replay or method.second is None else 2),
+        num_seeds=seeds_per_device * (1 if config.shared_replay or method.second is None else 2),
         memory_bytes=memory_bytes,
     )
     roles = _roles(method)
@@ -311,7 +321,10 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
         return run.replace(train=train.replace(key=key)), metrics
 
     program = config.program
-    seeds = jax.vmap
+
+    def seeds(fn: Callable, in_axes: int | tuple = 0) -> Callable:
+        return sharding.map_seeds(fn, mesh, in_axes)
+
     has_vice = method.uses_vice and config.vice_steps > 0
 
     if program == "cycle":
@@ -362,6 +375,7 @@ def make_iteration(config: IterationConfig, num_seeds: int, memory_bytes: int | 
 
     return Iteration(
         config=config,
+        mesh=mesh,
         learner=learner,
         env=env,
         networks=networks,
@@ -403,7 +417,7 @@ def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, j
     evaluation on or off changes no training number.
     """
     starts = jnp.asarray(iteration.env.eval_starts)
-    env = _evaluation_env(iteration, num_seeds * starts.shape[0])
+    env = _evaluation_env(iteration, sharding.seeds_per_device(num_seeds, iteration.mesh) * starts.shape[0])
 
     def measures(train: ts.TrainState, key: jax.Array) -> dict:
         final, _ = _policy_rollout(iteration, env, train, key, starts)
@@ -412,7 +426,8 @@ def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, j
             "eval/success": final.metrics["success"].astype(jnp.float32),
         }
 
-    return jax.jit(lambda states, key: jax.vmap(measures, in_axes=(0, None))(states.train, key))
+    per_seed = sharding.map_seeds(measures, iteration.mesh, in_axes=(0, None))
+    return jax.jit(lambda states, key: per_seed(states.train, key))
 
 
 def make_evaluation_trajectories(iteration: Iteration, start_indices: tuple[int, ...]) -> Callable:
