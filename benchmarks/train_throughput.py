@@ -21,10 +21,11 @@ import time
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh
 
 import envs
 from experiments.profiles import PROFILES, make_run_config
-from r3l_jax import counters, vae
+from r3l_jax import counters, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
 
@@ -37,22 +38,24 @@ def _seconds_per_call(run, calls: int) -> float:
     return (time.perf_counter() - start) / calls
 
 
-def _start(config: it.IterationConfig, seeds: int, program: str):
-    iteration = it.make_iteration(dataclasses.replace(config, program=program), seeds)
+def _start(config: it.IterationConfig, seeds: int, program: str, mesh: Mesh | None = None):
+    iteration = it.make_iteration(dataclasses.replace(config, program=program), seeds, mesh=mesh)
+    mesh = iteration.mesh
     vae_state = None
     if config.method_spec.encoder == "vae":
         one = vae.init(iteration.networks.vae, jax.random.key(1))
-        vae_state = jax.tree.map(lambda x: jnp.stack([x] * seeds), one)
-    state = iteration.init(jax.random.split(jax.random.key(0), seeds), vae_state)
+        vae_state = sharding.shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * seeds), one), mesh)
+    state = iteration.init(sharding.shard_seeds(jax.random.split(jax.random.key(0), seeds), mesh), vae_state)
     image = config.image_size
     goals = it.GoalExamples(
         {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}, {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}
     )
-    return iteration, state, goals
+    return iteration, state, sharding.replicate(goals, mesh)
 
 
-def time_iteration(config: it.IterationConfig, seeds: int, program: str, cycles: int) -> dict:
-    iteration, state, goals = _start(config, seeds, program)
+def time_iteration(config: it.IterationConfig, seeds: int, program: str, cycles: int, mesh: Mesh | None = None) -> dict:
+    """Seconds per cycle and per-seed rates of `seeds` seeds over `mesh` (default: every visible device that fits)."""
+    iteration, state, goals = _start(config, seeds, program, mesh)
     holder = {"state": state}
 
     def run():

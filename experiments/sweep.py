@@ -7,6 +7,7 @@
 
 Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); `<out>/sweep.json` records the
 sweep's arguments, so a directory holding another sweep is refused. The figures are written at the end.
+Every run spreads its seeds over all visible devices (and hosts); process 0 writes the files.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import jax
 import envs
 from experiments import train
 from experiments.profiles import PROFILES
-from r3l_jax import methods
+from r3l_jax import methods, sharding
 
 SWEEP_FILE = "sweep.json"
 FIGURES = ("4", "5", "7", "all")
@@ -44,18 +45,20 @@ def planned_runs(tasks: list[str], method_names: list[str] | None, figures: str)
 
 def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
     path = out / SWEEP_FILE
-    if path.exists():
+    new = not path.exists()
+    if not new:
         stored = json.loads(path.read_text())
         if stored != record:
             changed = sorted(k for k in set(stored) | set(record) if stored.get(k) != record.get(k))
             raise train.RunError(f"{out} holds another sweep (differs in {', '.join(changed)}); choose another --out")
         if not resume:
             raise train.RunError(f"{out} already holds this sweep; pass --resume to continue it")
-        return
-    if out.exists() and any(out.iterdir()):
+    elif out.exists() and any(out.iterdir()):
         raise train.RunError(f"{out} is not empty and holds no {SWEEP_FILE}: not a sweep directory")
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=2))
+    sharding.barrier("sweep directory checked")  # so every process has looked before process 0 writes
+    if new and sharding.is_writer():
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record, indent=2))
 
 
 def run_sweep(args: argparse.Namespace) -> list[dict]:
@@ -94,10 +97,11 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
         summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos))
         elapsed = time.perf_counter() - start
         print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
-    from experiments import figures
+    if sharding.is_writer():
+        from experiments import figures
 
-    written = figures.write_figures(out)
-    print(f"figures: {', '.join(str(p) for p in written)}")
+        written = figures.write_figures(out)
+        print(f"figures: {', '.join(str(p) for p in written)}")
     return summaries
 
 
@@ -121,6 +125,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = parse_args(argv)
+    sharding.initialize_distributed()
     print(f"devices: {jax.devices()}", flush=True)
     try:
         run_sweep(args)

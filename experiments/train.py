@@ -7,11 +7,15 @@
 The run directory holds `config.json` (the resolved config), the cached goal examples and VAE
 images, `metrics.jsonl` / `metrics.csv` (TensorBoard events too with the `tensorboard` extra),
 `checkpoints/<env step>/` and, when the run is complete, `summary.json`.
+
+The seeds are spread over every visible device (`r3l_jax.sharding`), and over the hosts of a
+multi-process run (`JAX_COORDINATOR_ADDRESS` set): all processes train, process 0 writes the files.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -27,7 +31,7 @@ import envs
 from envs import goals as goal_data
 from envs.video import write_video
 from experiments.profiles import PROFILES, RunConfig, make_run_config
-from r3l_jax import checkpoint, counters, methods, vae
+from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.run_log import MetricsWriter, Progress
 
@@ -45,7 +49,8 @@ def run_dict(config: RunConfig, seeds: int) -> dict:
 
 def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool) -> None:
     stored_path = run_dir / CONFIG_FILE
-    if run_dir.exists() and any(run_dir.iterdir()):
+    holds_a_run = run_dir.exists() and any(run_dir.iterdir())
+    if holds_a_run:
         if not resume:
             raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
         if not stored_path.exists():
@@ -53,15 +58,17 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool) -> None:
         differences = checkpoint.config_differences(json.loads(stored_path.read_text()), wanted)
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
-        return
-    run_dir.mkdir(parents=True, exist_ok=True)
-    stored_path.write_text(json.dumps(wanted, indent=2))
+    sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
+    if not holds_a_run and sharding.is_writer():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        stored_path.write_text(json.dumps(wanted, indent=2))
 
 
 def cached(path: Path, make) -> dict[str, np.ndarray]:
-    """The arrays in `path`, made and saved first if the file does not exist yet."""
-    if not path.exists():
+    """The arrays in `path`, made and saved first (by process 0) if the file does not exist yet."""
+    if sharding.is_writer() and not path.exists():
         goal_data.save_examples(path, make())
+    sharding.barrier(f"{path.name} written")
     with np.load(path) as data:
         return {k: data[k] for k in data.files}
 
@@ -110,7 +117,7 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
     if not np.all(np.isfinite(loss)):
         raise RunError(f"VAE pretraining diverged (non-finite loss at step {int(np.argmin(np.isfinite(loss)))})")
     logging.getLogger("r3l_jax").info("VAE pretrained: loss %.1f -> %.1f", loss[0], loss[-1])
-    return state
+    return sharding.from_process_0(state)
 
 
 VIDEO_SIZE = 64
@@ -122,7 +129,7 @@ def write_videos(run_dir: Path, iteration: it.Iteration, states: it.RunState, co
     starts = tuple(range(min(count, len(iteration.env.eval_starts))))
     if not starts:
         return []
-    first_seed = jax.tree.map(lambda x: x[0], states.train)
+    first_seed = sharding.first_local_seed(states.train)  # seed 0 on process 0, the one writing
     qpos = it.make_evaluation_trajectories(iteration, starts)(first_seed, key)
     viewer = envs.load(iteration.config.task, physics="c", image_size=VIDEO_SIZE)
     frames = np.asarray(jax.jit(jax.vmap(jax.vmap(viewer.render)))(qpos))  # [H + 1, starts, S, S, 3]
@@ -137,6 +144,19 @@ def nonfinite_learner(metrics: dict) -> str | None:
         if name.endswith("nonfinite") and np.any(value):
             return f"{name} (seed {int(np.argmax(np.asarray(value) > 0))})"
     return None
+
+
+class _NoMetrics:
+    """The metrics writer of a process that writes no files (all but process 0)."""
+
+    def write(self, step: int, metrics: dict) -> None:
+        pass
+
+
+def metrics_writer(run_dir: Path, resume: bool, start: int):
+    if not sharding.is_writer():
+        return contextlib.nullcontext(_NoMetrics())
+    return MetricsWriter(run_dir, resume=resume, truncate_after=start if resume else None)
 
 
 def seed_means(metrics: dict) -> dict:
@@ -159,22 +179,27 @@ def train(
 ) -> dict:
     wanted = run_dict(config, seeds)
     prepare_run_dir(run_dir, wanted, resume)
-    iteration = it.make_iteration(config.iteration, seeds)
-    goals = goal_examples(run_dir, config, goal_images)
+    mesh = sharding.seed_mesh(seeds)
+    iteration = it.make_iteration(config.iteration, seeds, mesh=mesh)
+    goals = sharding.replicate(goal_examples(run_dir, config, goal_images), mesh)
     evaluate = it.make_evaluate(iteration, seeds)
-    seed_keys = jax.random.split(jax.random.key(config.seed), seeds)
+    seed_keys = sharding.shard_seeds(jax.random.split(jax.random.key(config.seed), seeds), mesh)
     uses_vae = config.iteration.method_spec.encoder == "vae"
     start = checkpoint.latest_step(run_dir) if resume else None
 
     def stacked(vae_state):
-        return None if vae_state is None else jax.tree.map(lambda x: jnp.stack([x] * seeds), vae_state)
+        if vae_state is None:
+            return None
+        return sharding.shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * seeds), vae_state), mesh)
 
     if start is None:
         states = iteration.init(seed_keys, stacked(pretrained_vae(run_dir, config, iteration) if uses_vae else None))
         start = 0
     else:
         fresh_vae = (lambda: vae.init(iteration.networks.vae, jax.random.key(0))) if uses_vae else (lambda: None)
-        like = jax.eval_shape(lambda keys: iteration.init(keys, stacked(fresh_vae())), seed_keys)
+        like = sharding.seed_sharded_shapes(
+            jax.eval_shape(lambda keys: iteration.init(keys, stacked(fresh_vae())), seed_keys), mesh
+        )
         try:
             states, start = checkpoint.restore(run_dir, like, wanted)
         except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
@@ -188,11 +213,11 @@ def train(
     last_eval = None
 
     def evaluation(env_steps: int) -> dict:
-        return jax.device_get(evaluate(states, jax.random.fold_in(eval_key, env_steps)))
+        return sharding.to_host(evaluate(states, jax.random.fold_in(eval_key, env_steps)))
 
     with (
-        MetricsWriter(run_dir, resume=resume, truncate_after=start if resume else None) as writer,
-        Progress(total_cycles * per_cycle, initial=start, disable=not progress) as bar,
+        metrics_writer(run_dir, resume, start) as writer,
+        Progress(total_cycles * per_cycle, initial=start, disable=not progress or not sharding.is_writer()) as bar,
     ):
         if start == 0:
             last_eval = evaluation(0)
@@ -200,7 +225,7 @@ def train(
         wall = time.perf_counter()
         for cycle in range(cycles_done, total_cycles):
             states, metrics = iteration.cycle(states, goals)
-            metrics = jax.device_get(metrics)
+            metrics = sharding.to_host(metrics)
             env_steps = (cycle + 1) * per_cycle
             broken = nonfinite_learner(metrics)
             if broken:
@@ -218,7 +243,7 @@ def train(
                 checkpoint.save(run_dir, env_steps, states, wanted)
             bar.update(per_cycle, eval=f"{np.mean(last_eval['eval/measure']):.3f}" if last_eval else "-")
 
-    final_env_steps = counters.to_int(jax.tree.map(lambda x: x[0], states.train.env_steps))
+    final_env_steps = counters.to_int(sharding.first_local_seed(states.train.env_steps))
     summary = {
         "task": config.iteration.task,
         "method": config.iteration.method,
@@ -227,8 +252,9 @@ def train(
         "eval_measure": np.asarray(last_eval["eval/measure"]).tolist(),
         "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
     }
-    write_videos(run_dir, iteration, states, videos, eval_key)
-    (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    if sharding.is_writer():
+        write_videos(run_dir, iteration, states, videos, eval_key)
+        (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     return summary
 
 
@@ -291,6 +317,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = parse_args(argv)
+    sharding.initialize_distributed()
     try:
         config = config_from_args(args)
         summary = train(
