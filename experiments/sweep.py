@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import envs
 from experiments import train
 from experiments.profiles import PROFILES
 from r3l_jax import methods, sharding
+from r3l_jax.run_log import show_messages
 
 SWEEP_FILE = "sweep.json"
 FIGURES = ("4", "5", "7", "all")
@@ -123,7 +123,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    show_messages()
     args = parse_args(argv)
     sharding.initialize_distributed()
     print(f"devices: {jax.devices()}", flush=True)

@@ -33,7 +33,7 @@ from envs.video import write_video
 from experiments.profiles import PROFILES, RunConfig, make_run_config
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
-from r3l_jax.run_log import MetricsWriter, Progress
+from r3l_jax.run_log import MetricsWriter, Progress, show_messages
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
@@ -315,7 +315,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 
 def main(argv=None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    show_messages()
     args = parse_args(argv)
     sharding.initialize_distributed()
     try:

@@ -30,6 +30,21 @@ TENSORBOARD = "tensorboard"
 logger = logging.getLogger(__name__)
 
 
+def show_messages() -> None:
+    """Print the project's INFO messages (e.g. "VAE pretrained") on stderr, bare.
+
+    `logging.basicConfig` would do nothing here: importing orbax configures the root logger first.
+    A handler on the project's own logger also keeps the libraries' INFO output quiet.
+    """
+    project = logging.getLogger("r3l_jax")
+    if not project.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        project.addHandler(handler)
+    project.setLevel(logging.INFO)
+    project.propagate = False
+
+
 def _parse_record(line: bytes):
     record = json.loads(line.decode("utf-8"))
     if not isinstance(record, dict) or type(record.get("step")) is not int:
