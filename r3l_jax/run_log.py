@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import os
+import sys
 from pathlib import Path
 
 import jax
@@ -31,18 +32,14 @@ logger = logging.getLogger(__name__)
 
 
 def show_messages() -> None:
-    """Print the project's INFO messages (e.g. "VAE pretrained") on stderr, bare.
+    """Print the project's INFO messages (e.g. "VAE pretrained") bare on the current stderr, and
+    the libraries' warnings only.
 
-    `logging.basicConfig` would do nothing here: importing orbax configures the root logger first.
-    A handler on the project's own logger also keeps the libraries' INFO output quiet.
+    `force`: importing orbax has already configured the root logger (so a plain `basicConfig` does
+    nothing), and a second `main` in one process must write to the stderr of that moment.
     """
-    project = logging.getLogger("r3l_jax")
-    if not project.handlers:
-        handler = logging.StreamHandler()
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        project.addHandler(handler)
-    project.setLevel(logging.INFO)
-    project.propagate = False
+    logging.basicConfig(format="%(message)s", stream=sys.stderr, force=True)
+    logging.getLogger("r3l_jax").setLevel(logging.INFO)
 
 
 def _parse_record(line: bytes):

@@ -94,7 +94,8 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, capsys):
     # A damaged checkpoint is refused by name, not with a traceback.
     (broken / "checkpoints" / "40" / "manifest.json").write_text("{not json")
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 1
-    assert capsys.readouterr().err.startswith("error:")
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
 
 
 @pytest.mark.parametrize(
