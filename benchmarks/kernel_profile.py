@@ -24,7 +24,7 @@ _RUNTIME_EVENTS = ("ThreadpoolListener", "ThunkExecutor", "end: ")
 
 def _is_kernel_line(plane_name: str, line_name: str) -> bool:
     if plane_name.startswith("/device:"):
-        return "Stream" in line_name or "stream" in line_name
+        return "stream" in line_name.lower()
     return plane_name == "/host:CPU" and line_name.startswith("tf_XLAPjRtCpuClient")
 
 

@@ -60,7 +60,7 @@ def make_case(name: str, init: Callable, step: Callable) -> Case:
 
 
 def random_observation(like, key, batch):
-    """Random values shaped and typed as `like` (an ObsSpec, or one step's observation dict)."""
+    """Random values shaped and typed as `like` (an ObsSpec, or one step's arrays or shape structs)."""
     if isinstance(like, dict):
         obs = {name: jnp.zeros((batch,) + x.shape, x.dtype) for name, x in like.items()}
     else:
@@ -126,37 +126,44 @@ def vae_case(name: str, config: Config) -> Case:
     return make_case(name, init, lambda state, pixels, key: update(state, pixels, key)[0])
 
 
-def filled_replay(config: Config, key: jax.Array, with_latent: bool):
-    """(replay, state): 20 segments of 50 steps of random observations, as the iteration stores them
-    (pixels and proprioception, plus the frozen VAE's latents when SAC reads latents)."""
+SEGMENT_LENGTH, SEGMENTS = 50, 20
+
+
+def case_replay(config: Config, with_latent: bool):
+    """A replay of 20 segments of 50 steps holding what the iteration stores: pixels and
+    proprioception, plus the frozen VAE's latents when SAC reads latents."""
     one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
     if with_latent:
         one_step["latent"] = jnp.zeros(config.vae.latent_dim)
-    segment_length, segments = 50, 20
-    replay = make_replay(
+    return make_replay(
         one_step,
         {"action": jnp.zeros(config.action_dim)},
-        capacity=segment_length * segments,
-        segment_length=segment_length,
+        capacity=SEGMENT_LENGTH * SEGMENTS,
+        segment_length=SEGMENT_LENGTH,
     )
+
+
+def filled(replay, key: jax.Array):
+    """`replay`'s state, full of random observations (and zero actions)."""
+    actions = jax.tree.map(lambda s: jnp.zeros((SEGMENT_LENGTH, 1) + s.shape, s.dtype), replay.transition_spec)
     buffer = replay.init()
-    for k in jax.random.split(key, segments):
-        obs = jax.tree.map(lambda x: x[:, None], random_observation(one_step, k, segment_length + 1))
-        buffer = replay.add(buffer, obs, {"action": jnp.zeros((segment_length, 1, config.action_dim))})
-    return replay, buffer
+    for k in jax.random.split(key, SEGMENTS):
+        obs = random_observation(replay.observation_spec, k, SEGMENT_LENGTH + 1)
+        buffer = replay.add(buffer, jax.tree.map(lambda x: x[:, None], obs), actions)
+    return buffer
 
 
 def policy_update_case(name: str, config: Config, with_latent: bool) -> Case:
     """R3L's forward policy as the iteration runs it: sample, VICE reward, RND step, scales, SAC
     step (Algorithm 1, k = 0). With `with_latent`, SAC reads the latents stored in replay."""
     networks = ts.make_networks(config, with_vae=False)
-    replay, _ = filled_replay(config, jax.random.key(0), with_latent)
+    replay = case_replay(config, with_latent)
     update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
 
     def init(key):
         k_state, k_obs = jax.random.split(key)
         state = ts.make_train_state(networks, config, replay, k_state, perturb=None, vae_state=None)
-        return state.forward.replace(replay=filled_replay(config, k_obs, with_latent)[1]), None
+        return state.forward.replace(replay=filled(replay, k_obs)), None
 
     return make_case(name, init, lambda policy, _, key: update(policy, key)[0])
 
@@ -181,15 +188,15 @@ def vice_reward_case(name: str, config: Config) -> Case:
 
 def replay_sample_case(name: str, config: Config) -> Case:
     """One SAC batch drawn from a replay of pixel observations (the gather of every policy update)."""
-    replay, _ = filled_replay(config, jax.random.key(0), with_latent=False)
+    replay = case_replay(config, with_latent=False)
 
     def init(key):
-        return (filled_replay(config, key, with_latent=False)[1], jnp.zeros(())), None
+        return (filled(replay, key), jnp.zeros(())), None
 
     def step(carry, _, key):
         buffer, total = carry
         batch = replay.sample(buffer, key, config.sac.batch_size)
-        return buffer, total + jnp.mean(batch["obs"]["pixels"][..., 0].astype(jnp.float32))
+        return buffer, total + sum(jnp.mean(x.astype(jnp.float32)) for x in jax.tree.leaves(batch))
 
     return make_case(name, init, step)
 

@@ -125,7 +125,9 @@ def map_seeds(fn: Callable, mesh: Mesh, in_axes: int | tuple[int | None, ...] = 
 
 
 def to_host(tree: Any) -> Any:
-    """Seed-sharded arrays as whole numpy arrays on every process (`jax.device_get` on one process)."""
+    """Seed-sharded arrays as whole numpy arrays on every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)  # one batched transfer, where the gather copies leaf by leaf
     return multihost_utils.process_allgather(tree, tiled=True)
 
 
