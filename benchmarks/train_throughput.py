@@ -1,14 +1,15 @@
 """Env steps/s and gradient steps/s of the whole R3L iteration, one program against a Python loop.
 
     python -m benchmarks.train_throughput [--seeds 1 10] [--method r3l] [--profile paper] [--cycles 3]
-                                          [--out train_throughput.json]
+                                          [--conv-dtypes float32 bfloat16] [--out train_throughput.json]
 
 Columns, measured side by side in one run on the same machine:
   cycle  one jitted program per alternation cycle (lax.scan over the H steps of each turn)
   step   the same pure functions, one jitted program per env step driven from Python: the
          structure of the authors' softlearning loop (sample a step, then train, in Python)
 and, to say where the time goes, the parts of one env step at the same batch: the physics alone,
-the render alone and one update of the task policy (all seeds vmapped).
+the render alone and one update of the task policy (all seeds vmapped). Each `--conv-dtypes`
+(`Config.conv_dtype`) is measured in turn.
 The VAE is freshly initialised rather than pretrained: throughput does not depend on its weights.
 """
 
@@ -116,12 +117,17 @@ def main() -> None:
     parser.add_argument("--programs", nargs="+", default=["cycle", "step"], choices=["cycle", "step"])
     parser.add_argument("--cycles", type=int, default=3, help="timed cycles per cell")
     parser.add_argument("--replay-capacity", type=int, default=20_000, help="small: throughput does not depend on it")
+    parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     parser.add_argument("--out")
     args = parser.parse_args()
     if min(args.seeds) < 1 or args.cycles < 1:
         parser.error("--seeds and --cycles must be >= 1")
     config = make_run_config(args.profile, args.task, args.method).iteration
     config = dataclasses.replace(config, replay_capacity=args.replay_capacity)
+    configs = {
+        dtype: dataclasses.replace(config, learner=dataclasses.replace(config.learner, conv_dtype=dtype))
+        for dtype in args.conv_dtypes
+    }
     report = {
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
@@ -131,32 +137,35 @@ def main() -> None:
         "rows": [],
     }
     print(f"{report['device']} ({report['backend']}), {args.method} on {args.task}, profile {args.profile}")
-    print(f"{'seeds':>5} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18} {'first cycle s':>14}")
+    header = f"{'seeds':>5} {'convs':>8} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18}"
+    print(f"{header} {'first cycle s':>14}")
     for seeds in args.seeds:
-        for program in args.programs:
-            row = time_iteration(config, seeds, program, args.cycles)
-            report["rows"].append(row)
+        for dtype, dtype_config in configs.items():
+            for program in args.programs:
+                row = {"conv_dtype": dtype, **time_iteration(dtype_config, seeds, program, args.cycles)}
+                report["rows"].append(row)
+                print(
+                    f"{seeds:>5} {dtype:>8} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
+                    f"{row['grad_steps_per_s_per_seed']:>18,.1f} {row['first_cycle_s']:>14.1f}",
+                    flush=True,
+                )
+            parts = time_parts(dtype_config, seeds, calls=5)
+            report["rows"].append({"seeds": seeds, "conv_dtype": dtype, "parts": parts})
             print(
-                f"{seeds:>5} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
-                f"{row['grad_steps_per_s_per_seed']:>18,.1f} {row['first_cycle_s']:>14.1f}",
+                f"{seeds:>5} {dtype:>8} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, render "
+                f"{1e3 * parts['render_s']:.2f} ms, task-policy update {1e3 * parts['update_s']:.2f} ms",
                 flush=True,
             )
-        parts = time_parts(config, seeds, calls=5)
-        report["rows"].append({"seeds": seeds, "parts": parts})
-        print(
-            f"{seeds:>5} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, render "
-            f"{1e3 * parts['render_s']:.2f} ms, task-policy update {1e3 * parts['update_s']:.2f} ms",
-            flush=True,
-        )
-        if args.out:
-            with open(args.out, "w") as f:
-                json.dump(report, f, indent=2)
+            if args.out:
+                with open(args.out, "w") as f:
+                    json.dump(report, f, indent=2)
     rows = [r for r in report["rows"] if "program" in r]
     for seeds in args.seeds:
-        by = {r["program"]: r for r in rows if r["seeds"] == seeds}
-        if {"cycle", "step"} <= set(by):
-            ratio = by["cycle"]["env_steps_per_s_per_seed"] / by["step"]["env_steps_per_s_per_seed"]
-            print(f"{seeds} seed(s): one program is {ratio:.2f}x the Python-driven loop")
+        for dtype in configs:
+            by = {r["program"]: r for r in rows if r["seeds"] == seeds and r["conv_dtype"] == dtype}
+            if {"cycle", "step"} <= set(by):
+                ratio = by["cycle"]["env_steps_per_s_per_seed"] / by["step"]["env_steps_per_s_per_seed"]
+                print(f"{seeds} seed(s), {dtype} convs: one program is {ratio:.2f}x the Python-driven loop")
 
 
 if __name__ == "__main__":

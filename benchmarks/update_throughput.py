@@ -11,8 +11,9 @@ one VICE, RND and VAE step; and the task policy's whole per-step update of R3L (
 reward, RND step, running scales, SAC step), with the frozen VAE's latents stored in replay (as the
 iteration does) and without a VAE; and two parts of that update alone: the VICE reward (classifier
 forward on one batch) and the replay sample. Every case with convs
-runs once per `--conv-impls` (`Config.conv_impl`), named e.g. `sac_pixels[lax]`, all from the same
-initial state; `--cases sac_pixels` selects each impl, `--cases sac_pixels[lax]` one. All numbers of
+runs once per `--conv-impls` (`Config.conv_impl`) and `--conv-dtypes` (`Config.conv_dtype`), named
+e.g. `sac_pixels[lax]` (float32) or `sac_pixels[patches,bfloat16]`, all from the same initial state;
+`--cases sac_pixels` selects every variant, `--cases sac_pixels[lax]` one. All numbers of
 one run come from one machine, side by side. The JSON is rewritten after every case, so a run cut
 short keeps what it measured.
 """
@@ -33,12 +34,13 @@ import jax.numpy as jnp
 from benchmarks.kernel_profile import format_kernels, top_kernels
 from r3l_jax import rnd, sac, vae, vice
 from r3l_jax import train_state as ts
-from r3l_jax.config import Config, ConvImpl, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.config import Config, ConvDtype, ConvImpl, ConvSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
 from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
 CONV_IMPLS: tuple[ConvImpl, ...] = ("lax", "patches", "patches_conv")
+CONV_DTYPES: tuple[ConvDtype, ...] = ("float32", "bfloat16")
 ROW = "{:36s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
 
 
@@ -201,14 +203,26 @@ def replay_sample_case(name: str, config: Config) -> Case:
     return make_case(name, init, step)
 
 
-def conv_variants(name: str, build: Callable[[str, Config], Case], config: Config, impls) -> list[Case]:
-    """`build` once per conv impl, named `name[impl]`. All start from the first one's init: the impls
-    share their parameters, so every impl starts from the same state, and the init compiles once."""
-    cases = [build(f"{name}[{impl}]", dataclasses.replace(config, conv_impl=impl)) for impl in impls]
+def variant_label(conv: ConvSpec) -> str:
+    return conv.impl if conv.dtype == "float32" else f"{conv.impl},{conv.dtype}"
+
+
+def conv_variants(name: str, build: Callable[[str, Config], Case], config: Config, convs) -> list[Case]:
+    """`build` once per conv spec, named `name[impl]` or `name[impl,dtype]`. All start from the first
+    one's init: the variants share their parameters, so every one starts from the same state, and
+    the init compiles once."""
+    cases = [
+        build(f"{name}[{variant_label(conv)}]", dataclasses.replace(config, conv_impl=conv.impl, conv_dtype=conv.dtype))
+        for conv in convs
+    ]
     return [dataclasses.replace(c, init=cases[0].init, init_seeds=cases[0].init_seeds) for c in cases]
 
 
-def make_cases(config: Config, conv_impls: tuple[ConvImpl, ...] = CONV_IMPLS) -> list[Case]:
+def conv_specs(impls: tuple[ConvImpl, ...], dtypes: tuple[ConvDtype, ...] = ("float32",)) -> tuple[ConvSpec, ...]:
+    return tuple(ConvSpec(impl, dtype) for dtype in dtypes for impl in impls)
+
+
+def make_cases(config: Config, convs: tuple[ConvSpec, ...] = conv_specs(CONV_IMPLS)) -> list[Case]:
     latent = dataclasses.replace(
         config, sac=dataclasses.replace(config.sac, obs=latent_obs_spec(config.vae.latent_dim))
     )
@@ -218,15 +232,15 @@ def make_cases(config: Config, conv_impls: tuple[ConvImpl, ...] = CONV_IMPLS) ->
         return lambda name, config: policy_update_case(name, config, with_latent)
 
     return [
-        *conv_variants("sac_pixels", sac_case, config, conv_impls),
+        *conv_variants("sac_pixels", sac_case, config, convs),
         sac_case("sac_latent", latent),
         sac_case("sac_state", state_only),
-        *conv_variants("vice", vice_case, config, conv_impls),
-        *conv_variants("vice_reward", vice_reward_case, config, conv_impls),
-        *conv_variants("rnd", rnd_case, config, conv_impls),
-        *conv_variants("vae", vae_case, config, conv_impls),
-        *conv_variants("r3l_forward_update", policy_update(True), latent, conv_impls),
-        *conv_variants("r3l_no_vae_forward_update", policy_update(False), config, conv_impls),
+        *conv_variants("vice", vice_case, config, convs),
+        *conv_variants("vice_reward", vice_reward_case, config, convs),
+        *conv_variants("rnd", rnd_case, config, convs),
+        *conv_variants("vae", vae_case, config, convs),
+        *conv_variants("r3l_forward_update", policy_update(True), latent, convs),
+        *conv_variants("r3l_no_vae_forward_update", policy_update(False), config, convs),
         replay_sample_case("replay_sample", config),
     ]
 
@@ -327,16 +341,23 @@ def fmt(x: float | None) -> str:
     return f"{x:.2f}" if x < 10 else f"{x:.1f}"
 
 
-def print_versus_lax(cases: list[Case], results: dict, seeds: int) -> None:
-    """Each conv impl's throughput as a multiple of the lax impl's, 1 seed and `seeds` seeds."""
+def print_versus_first_variant(cases: list[Case], results: dict, seeds: int) -> None:
+    """Each conv variant's throughput as a multiple of its case's first variant's, 1 seed and `seeds`
+    seeds (the first of `--conv-impls`, in the first of `--conv-dtypes`)."""
     many = f"{seeds}_seeds_seed_steps_per_s"
-    pairs = [(c.name, f"{c.base_name}[lax]") for c in cases if c.name != c.base_name]
-    pairs = [(name, lax) for name, lax in pairs if name != lax and {name, lax} <= results.keys()]
-    if pairs:
-        print(f"\nvs the same case's [lax]: {'1 seed':>9s} {f'{seeds} seeds':>9s}")
-    for name, lax in pairs:
-        one_ratio = results[name]["one_seed_steps_per_s"] / results[lax]["one_seed_steps_per_s"]
-        print(f"{name:36s} {fmt(one_ratio):>9s} {fmt(results[name][many] / results[lax][many]):>9s}")
+    first = {}
+    for c in cases:
+        if c.name != c.base_name and c.name in results:
+            first.setdefault(c.base_name, c.name)
+    pairs = [(c.name, first[c.base_name]) for c in cases if c.name in results and c.base_name in first]
+    pairs = [(name, base) for name, base in pairs if name != base]
+    for name, base in pairs:
+        if name == pairs[0][0]:
+            print(f"\nvs the case's first variant:          {'1 seed':>9s} {f'{seeds} seeds':>9s}")
+        one_ratio = results[name]["one_seed_steps_per_s"] / results[base]["one_seed_steps_per_s"]
+        many_ratio = results[name][many] / results[base][many]
+        label = f"{name} / {base.split('[')[1][:-1]}"
+        print(f"{label:36s} {fmt(one_ratio):>9s} {fmt(many_ratio):>9s}")
 
 
 def main() -> None:
@@ -346,13 +367,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--cases", nargs="*", help="subset: full (sac_pixels[lax]) or base (sac_pixels) names")
     parser.add_argument("--conv-impls", nargs="+", default=list(CONV_IMPLS), choices=CONV_IMPLS)
+    parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=CONV_DTYPES)
     parser.add_argument("--no-scan", action="store_true", help="skip the scan columns (the unrolled compile is long)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="timing of each column lasts at least this")
     parser.add_argument("--kernels", type=int, default=0, help="print each case's N largest kernels (seeds vmapped)")
     args = parser.parse_args()
     calls, scan_length = (4, 5) if args.quick else (20, 20)
     config = Config(obs=pixel_obs_spec(32))
-    cases = select(make_cases(config, tuple(args.conv_impls)), args.cases)
+    cases = select(make_cases(config, conv_specs(tuple(args.conv_impls), tuple(args.conv_dtypes))), args.cases)
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
     print(f"at least {calls} calls and {args.min_seconds} s per column; steps/s ({args.seeds} seeds: in aggregate)")
@@ -379,6 +401,7 @@ def main() -> None:
         "seeds": args.seeds,
         "scan": not args.no_scan,
         "conv_impls": args.conv_impls,
+        "conv_dtypes": args.conv_dtypes,
         "cases": results,
     }
     for case in cases:
@@ -404,7 +427,7 @@ def main() -> None:
             r["kernels"] = [{"name": n, "us_per_call": us, "launches_per_call": c} for n, us, c in kernels]
             print(format_kernels(kernels), flush=True)
         write_json(args.out, summary)
-    print_versus_lax(cases, results, args.seeds)
+    print_versus_first_variant(cases, results, args.seeds)
 
 
 if __name__ == "__main__":

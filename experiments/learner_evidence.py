@@ -223,9 +223,10 @@ def main() -> None:
     parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)
+    parser.add_argument("--conv-dtype", choices=["float32", "bfloat16"], default="float32")
     args = parser.parse_args()
     use_tasks = args.images == "tasks" or (args.images == "auto" and importlib.util.find_spec("envs.goals"))
-    config = Config(obs=pixel_obs_spec(32))
+    config = Config(obs=pixel_obs_spec(32), conv_dtype=args.conv_dtype)
     vae_config = dataclasses.replace(
         config.vae,
         batch_size=args.vae_batch,

@@ -21,6 +21,19 @@ ConvImpl = Literal["lax", "patches", "patches_conv"]
 # inside a rolled lax.scan; 'patches_conv' 0.2x (it takes the windows with a depthwise identity conv,
 # a grouped conv itself, slow on XLA:CPU).
 DEFAULT_CONV_IMPL: ConvImpl = "patches"
+# What the convs multiply: 'float32', or 'bfloat16' windows and kernels with float32 accumulation
+# (parameters, biases, everything after the conv trunks and all optimizer state stay float32). At
+# 10 vmapped seeds on a GPU the patch convs are bound by the bytes of their windows, which bfloat16
+# halves; on XLA:CPU bfloat16 matmuls are emulated and slower.
+ConvDtype = Literal["float32", "bfloat16"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvSpec:
+    """How every 3x3 conv and transposed conv of a network is computed (`ConvImpl`, `ConvDtype`)."""
+
+    impl: ConvImpl = DEFAULT_CONV_IMPL
+    dtype: ConvDtype = "float32"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +165,11 @@ class Config:
     reward_scale_floor: float = 1e-3
     # Of SAC's encoder, the VICE classifier, RND's networks and the VAE (see `ConvImpl`).
     conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv_dtype: ConvDtype = "float32"
+
+    @property
+    def conv(self) -> ConvSpec:
+        return ConvSpec(self.conv_impl, self.conv_dtype)
 
     @property
     def sac_obs(self) -> ObsSpec:

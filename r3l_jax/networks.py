@@ -3,7 +3,8 @@
 All modules take batched inputs (leading axes first). Images are uint8 HxWx3 and are rescaled to
 [-1, 1] inside the trunk; float images are taken as already rescaled (mixup feeds those).
 
-Convs come in implementations of one function with one parameter layout (`Config.conv_impl`):
+Convs come in implementations of one function with one parameter layout (`Config.conv_impl`),
+computed in float32 or with bfloat16 inputs (`Config.conv_dtype`):
 'lax' is `nn.Conv` / `nn.ConvTranspose`; 'patches' and 'patches_conv' are `PatchConv`, a patch
 extraction without parameters followed by one matmul with the kernel. Under `jax.vmap` over
 parameters (one set per seed) the lax conv becomes a grouped convolution, which XLA:GPU runs slowly
@@ -12,6 +13,7 @@ parameters (one set per seed) the lax conv becomes a grouped convolution, which 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 
@@ -21,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from r3l_jax.config import DEFAULT_CONV_IMPL, ConvImpl, ObsSpec
+from r3l_jax.config import ConvDtype, ConvImpl, ConvSpec, ObsSpec
 
 Observation = Mapping[str, jax.Array]
 
@@ -106,10 +108,13 @@ def kernel_rows(kernel: jax.Array, impl: ConvImpl) -> jax.Array:
     return kernel.reshape(-1, kernel.shape[-1])
 
 
-def patch_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, impl: ConvImpl) -> jax.Array:
-    """A conv (HWIO kernel, no bias) as patch extraction and one matmul."""
-    patches = PATCH_EXTRACTORS[impl](x, kernel.shape[:2], strides, padding)
-    return jnp.einsum("...k,ko->...o", patches, kernel_rows(kernel, impl))
+def patch_conv(
+    x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, impl: ConvImpl, dtype: ConvDtype
+) -> jax.Array:
+    """A conv (HWIO kernel, no bias) as patch extraction and one matmul of `dtype` inputs, float32 out."""
+    patches = PATCH_EXTRACTORS[impl](x.astype(dtype), kernel.shape[:2], strides, padding)
+    rows = kernel_rows(kernel, impl).astype(dtype)
+    return jnp.einsum("...k,ko->...o", patches, rows, preferred_element_type=jnp.float32)
 
 
 def depth_to_space(x: jax.Array, factor: int = 2) -> jax.Array:
@@ -141,7 +146,7 @@ def transposed_phase_taps(kernel_size: int, stride: int) -> tuple[np.ndarray, tu
     return taps, (-d_min, d_max)
 
 
-def patch_conv_transpose(x: jax.Array, kernel: jax.Array, stride: int, impl: ConvImpl) -> jax.Array:
+def patch_conv_transpose(x: jax.Array, kernel: jax.Array, stride: int, impl: ConvImpl, dtype: ConvDtype) -> jax.Array:
     """`nn.ConvTranspose(padding='SAME')` (HWIO kernel, no bias, one stride for both axes) without the
     zeros of the dilated input: a stride-1 conv to stride^2 phases of each output channel, then
     depth-to-space. For 3x3, stride 2: a 2x2 window; 9 of its 16 (offset, phase) pairs carry a tap."""
@@ -149,7 +154,7 @@ def patch_conv_transpose(x: jax.Array, kernel: jax.Array, stride: int, impl: Con
     # HIGHEST: only picks kernel entries, which TF32 (GPU default precision) would round.
     phases = jnp.einsum("pai,qbj,ijco->abcpqo", taps_h, taps_w, kernel, precision=lax.Precision.HIGHEST)
     phases = phases.reshape(phases.shape[:3] + (-1,))  # HWIO, output channels ordered (p, q, cout)
-    return depth_to_space(patch_conv(x, phases, (1, 1), (pad_h, pad_w), impl), stride)
+    return depth_to_space(patch_conv(x, phases, (1, 1), (pad_h, pad_w), impl, dtype), stride)
 
 
 class PatchConv(nn.Module):
@@ -161,6 +166,7 @@ class PatchConv(nn.Module):
     strides: tuple[int, int] = (1, 1)
     transposed: bool = False
     impl: ConvImpl = "patches"  # or 'patches_conv'
+    dtype: ConvDtype = "float32"
     kernel_init: Callable = nn.linear.default_kernel_init
     bias_init: Callable = nn.initializers.zeros_init()
 
@@ -171,41 +177,46 @@ class PatchConv(nn.Module):
         if self.transposed:
             if self.strides[0] != self.strides[1]:
                 raise ValueError(f"PatchConv(transposed=True) takes one stride for both axes, got {self.strides}")
-            return patch_conv_transpose(x, kernel, self.strides[0], self.impl) + bias
+            return patch_conv_transpose(x, kernel, self.strides[0], self.impl, self.dtype) + bias
         padding = conv_same_padding(x.shape[-3:-1], self.kernel_size, self.strides)
-        return patch_conv(x, kernel, self.strides, padding, self.impl) + bias
+        return patch_conv(x, kernel, self.strides, padding, self.impl, self.dtype) + bias
 
 
 def conv3x3(
     features: int,
-    strides: int = 1,
-    impl: ConvImpl = DEFAULT_CONV_IMPL,
+    strides: int,
+    conv: ConvSpec,
     transposed: bool = False,
     name: str | None = None,
 ) -> nn.Module:
-    """A 3x3 SAME conv (or transposed conv) layer in the implementation `impl` (module docstring).
+    """A 3x3 SAME conv (or transposed conv) layer computed as `conv` says (module docstring).
 
     Inside `nn.compact`, pass `name`: the default names of nn.Conv and PatchConv differ, and a
     checkpoint written with one impl must load into the other.
     """
-    if impl == "lax":
-        layer = nn.ConvTranspose if transposed else nn.Conv
-        return layer(features, (3, 3), strides=(strides, strides), padding="SAME", name=name)
-    return PatchConv(features, (3, 3), (strides, strides), transposed=transposed, impl=impl, name=name)
+    if conv.impl == "lax":
+        # float32 accumulation and outputs, as PatchConv's: bfloat16 outputs round the sums of the
+        # bias gradient over every pixel by up to 25 %.
+        args = dict(strides=(strides, strides), padding="SAME", dtype=conv.dtype, name=name)
+        if transposed:
+            return nn.ConvTranspose(features, (3, 3), preferred_element_type=jnp.float32, **args)
+        accumulate_float32 = functools.partial(lax.conv_general_dilated, preferred_element_type=jnp.float32)
+        return nn.Conv(features, (3, 3), conv_general_dilated=accumulate_float32, **args)
+    return PatchConv(features, (3, 3), (strides, strides), transposed, conv.impl, conv.dtype, name=name)
 
 
 class ConvTrunk(nn.Module):
     """3x3 stride-2 SAME convs with LeakyReLU, no pooling, flattened (the paper's conv encoders)."""
 
     filters: Sequence[int]
-    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv: ConvSpec = ConvSpec()
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
         x = pixels_to_signed_unit(pixels)
         for i, features in enumerate(self.filters):
-            x = nn.leaky_relu(conv3x3(features, 2, self.conv_impl, name=f"Conv_{i}")(x))
-        return x.reshape(x.shape[:-3] + (-1,))
+            x = nn.leaky_relu(conv3x3(features, 2, self.conv, name=f"Conv_{i}")(x))
+        return x.reshape(x.shape[:-3] + (-1,)).astype(jnp.float32)
 
 
 class MLP(nn.Module):
@@ -227,14 +238,14 @@ class ObservationEncoder(nn.Module):
 
     spec: ObsSpec
     conv_filters: Sequence[int]
-    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv: ConvSpec = ConvSpec()
 
     @nn.compact
     def __call__(self, obs: Observation) -> jax.Array:
         check_observation(self.spec, obs)
         parts = [obs[name].astype(jnp.float32) for name, _ in self.spec.vector_dims]
         if self.spec.image_key is not None:
-            parts.insert(0, ConvTrunk(self.conv_filters, self.conv_impl)(obs[self.spec.image_key]))
+            parts.insert(0, ConvTrunk(self.conv_filters, self.conv)(obs[self.spec.image_key]))
         return jnp.concatenate(parts, axis=-1)
 
 
@@ -278,10 +289,10 @@ class Critic(nn.Module):
     conv_filters: Sequence[int]
     hidden: Sequence[int]
     num_critics: int
-    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv: ConvSpec = ConvSpec()
 
     def setup(self):
-        self.encoder = ObservationEncoder(self.spec, self.conv_filters, self.conv_impl)
+        self.encoder = ObservationEncoder(self.spec, self.conv_filters, self.conv)
         self.heads = QEnsemble(self.hidden, self.num_critics)
 
     def __call__(self, obs: Observation, action: jax.Array) -> jax.Array:

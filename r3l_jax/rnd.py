@@ -54,7 +54,7 @@ class RNDNetworks:
 
 def make_networks(config: Config) -> RNDNetworks:
     rnd = config.rnd
-    encoder = ObservationEncoder(config.rnd_obs, rnd.conv_filters, config.conv_impl)
+    encoder = ObservationEncoder(config.rnd_obs, rnd.conv_filters, config.conv)
     net = EmbeddingNet(encoder, rnd.hidden, rnd.embedding_dim)
     return RNDNetworks(net, optax.adam(rnd.learning_rate))
 

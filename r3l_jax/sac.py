@@ -63,7 +63,7 @@ def make_networks(config: Config) -> SACNetworks:
     """Actor, twin critic (with the encoder) and the shared Adam optimizer, sized by `config`."""
     sac = config.sac
     actor = TanhGaussianActor(sac.hidden, config.action_dim, sac.log_std_min, sac.log_std_max)
-    critic = Critic(config.sac_obs, sac.conv_filters, sac.hidden, sac.num_critics, config.conv_impl)
+    critic = Critic(config.sac_obs, sac.conv_filters, sac.hidden, sac.num_critics, config.conv)
     target_entropy = -float(config.action_dim) if sac.target_entropy is None else sac.target_entropy
     return SACNetworks(actor, critic, optax.adam(sac.learning_rate), target_entropy)
 

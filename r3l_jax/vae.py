@@ -23,7 +23,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from r3l_jax.config import DEFAULT_CONV_IMPL, Config, ConvImpl
+from r3l_jax.config import Config, ConvSpec
 from r3l_jax.gradients import any_nonfinite, gradient_step
 from r3l_jax.networks import ConvTrunk, conv3x3, depth_to_space
 from r3l_jax.vice import sigmoid_cross_entropy
@@ -35,21 +35,21 @@ class SubpixelUpsample(nn.Module):
     """x2 upsampling: a 3x3 conv to 4x `features` channels, then depth-to-space."""
 
     features: int
-    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv: ConvSpec = ConvSpec()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return depth_to_space(conv3x3(4 * self.features, 1, self.conv_impl, name="Conv_0")(x))
+        return depth_to_space(conv3x3(4 * self.features, 1, self.conv, name="Conv_0")(x))
 
 
-def upsampling_layer(features: int, mode: str, conv_impl: ConvImpl) -> nn.Module:
+def upsampling_layer(features: int, mode: str, conv: ConvSpec) -> nn.Module:
     """x2 upsampling with `features` output channels (`VAEConfig.upsampling`).
 
     'transpose' is the bare transposed conv, not wrapped, so its parameters keep their place.
     """
     if mode == "transpose":
-        return conv3x3(features, 2, conv_impl, transposed=True)
-    return SubpixelUpsample(features, conv_impl)
+        return conv3x3(features, 2, conv, transposed=True)
+    return SubpixelUpsample(features, conv)
 
 
 class VAE(nn.Module):
@@ -60,10 +60,10 @@ class VAE(nn.Module):
     latent_dim: int
     image_shape: tuple[int, int, int]
     upsampling: str = "transpose"
-    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv: ConvSpec = ConvSpec()
 
     def setup(self):
-        self.trunk = ConvTrunk(self.conv_filters, self.conv_impl)
+        self.trunk = ConvTrunk(self.conv_filters, self.conv)
         self.to_moments = nn.Dense(2 * self.latent_dim)
         downsample = 2 ** len(self.deconv_filters)
         self.base_shape = (
@@ -72,8 +72,8 @@ class VAE(nn.Module):
             self.conv_filters[-1],
         )
         self.from_latent = nn.Dense(int(np.prod(self.base_shape)))
-        self.deconvs = [upsampling_layer(f, self.upsampling, self.conv_impl) for f in self.deconv_filters]
-        self.to_logits = conv3x3(self.image_shape[-1], 1, self.conv_impl)
+        self.deconvs = [upsampling_layer(f, self.upsampling, self.conv) for f in self.deconv_filters]
+        self.to_logits = conv3x3(self.image_shape[-1], 1, self.conv)
 
     def encode(self, pixels: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean, log_var = jnp.split(self.to_moments(self.trunk(pixels)), 2, axis=-1)
@@ -83,7 +83,7 @@ class VAE(nn.Module):
         x = nn.leaky_relu(self.from_latent(z)).reshape(z.shape[:-1] + self.base_shape)
         for deconv in self.deconvs:
             x = nn.leaky_relu(deconv(x))
-        return self.to_logits(x)
+        return self.to_logits(x).astype(jnp.float32)
 
     def __call__(self, pixels: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         mean, log_var = self.encode(pixels)
@@ -110,7 +110,7 @@ def make_networks(config: Config) -> VAENetworks:
     shape = config.obs.image_shape
     if shape[0] % 2 ** len(vae.deconv_filters) or shape[1] % 2 ** len(vae.deconv_filters):
         raise ValueError(f"VAE needs image sides divisible by {2 ** len(vae.deconv_filters)}, got {shape}")
-    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling, config.conv_impl)
+    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling, config.conv)
     return VAENetworks(net, optax.adam(vae.learning_rate))
 
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from r3l_jax.config import DEFAULT_CONV_IMPL, Config, ConvImpl, ObsSpec
+from r3l_jax.config import Config, ConvSpec, ObsSpec
 from r3l_jax.gradients import any_nonfinite, gradient_step
 from r3l_jax.networks import (
     MLP,
@@ -50,12 +50,12 @@ class Classifier(nn.Module):
     spec: ObsSpec  # a `classifier_spec`
     conv_filters: tuple[int, ...]
     hidden: tuple[int, ...]
-    conv_impl: ConvImpl = DEFAULT_CONV_IMPL
+    conv: ConvSpec = ConvSpec()
 
     @nn.compact
     def __call__(self, obs: Observation) -> jax.Array:
         if self.spec.image_key is not None:
-            features = ConvTrunk(self.conv_filters, self.conv_impl)(obs[self.spec.image_key])
+            features = ConvTrunk(self.conv_filters, self.conv)(obs[self.spec.image_key])
         else:
             features = jnp.concatenate([obs[name].astype(jnp.float32) for name, _ in self.spec.vector_dims], -1)
         return MLP(self.hidden, 1)(features)[..., 0]
@@ -79,7 +79,7 @@ class VICENetworks:
 
 def make_networks(config: Config) -> VICENetworks:
     vice = config.vice
-    classifier = Classifier(classifier_spec(config.obs), vice.conv_filters, vice.hidden, config.conv_impl)
+    classifier = Classifier(classifier_spec(config.obs), vice.conv_filters, vice.hidden, config.conv)
     return VICENetworks(classifier, optax.adam(vice.learning_rate))
 
 

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
 from r3l_jax import rnd, sac, vae, vice
 from r3l_jax.config import Config, pixel_obs_spec, tiny
@@ -148,3 +149,36 @@ def test_learners_have_the_same_parameters_and_outputs_in_each_impl(upsampling):
         config = dataclasses.replace(lax_config, conv_impl=impl)
         assert jax.eval_shape(lambda config=config: learner_params(config)) == shapes
         assert_trees_close(outputs(config, params, obs), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("impl", ["lax", "patches"])
+def test_bfloat16_convs_keep_float32_parameters_outputs_and_gradients(impl):
+    """`conv_dtype='bfloat16'` rounds only what the convs multiply: the parameters, the learners'
+    outputs and their gradients stay float32 and near the float32 values. (Gradients are compared
+    as whole vectors: a rounded feature that flips a ReLU of these tiny nets moves single entries.)"""
+    config = tiny(Config(obs=pixel_obs_spec(16), conv_impl=impl))
+    bfloat16 = dataclasses.replace(config, conv_dtype="bfloat16")
+    shapes = jax.eval_shape(lambda: learner_params(config))
+    assert jax.eval_shape(lambda: learner_params(bfloat16)) == shapes
+    rng = np.random.default_rng(1)
+    params = random_like(shapes, rng)
+    obs = example_observation(config.obs, (2,))
+    obs["pixels"] = jnp.asarray(rng.integers(0, 256, obs["pixels"].shape), jnp.uint8)
+
+    @jax.jit
+    def outputs_and_gradients(params):
+        def totals(params, config):
+            return {name: jnp.sum(y) for name, y in learner_outputs(config, params, obs).items()}
+
+        return {
+            name: (learner_outputs(c, params, obs), jax.jacrev(totals)(params, c))
+            for name, c in (("float32", config), ("bfloat16", bfloat16))
+        }
+
+    results = outputs_and_gradients(params)
+    assert {x.dtype for x in jax.tree.leaves(results["bfloat16"])} == {jnp.dtype(jnp.float32)}
+    (outputs, gradients), (want_outputs, want_gradients) = results["bfloat16"], results["float32"]
+    assert_trees_close(outputs, want_outputs, atol=3e-2)
+    for learner in outputs:
+        got, want = (ravel_pytree(g[learner][learner])[0] for g in (gradients, want_gradients))
+        assert jnp.linalg.norm(got - want) < 0.15 * jnp.linalg.norm(want), learner
