@@ -88,11 +88,12 @@ def make_run_config(profile: str, task: str, method: str, **iteration_overrides)
             iteration, env_steps=20, eval_every=10, checkpoint_every=1, goal_examples=8, vae_images=16, vae_steps=3
         )
     learner = default_learner(task) if profile == "paper" else _cpu_learner(task)
-    replay = 500_000 if profile == "paper" else 100_000
-    image = {} if profile == "paper" else {"image_size": CPU_IMAGE_SIZE}
-    iteration = IterationConfig(
-        task=task, method=method, learner=learner, replay_capacity=replay, **(image | iteration_overrides)
+    defaults = (
+        {"replay_capacity": 500_000}
+        if profile == "paper"
+        else {"replay_capacity": 100_000, "image_size": CPU_IMAGE_SIZE}
     )
+    iteration = IterationConfig(task=task, method=method, learner=learner, **(defaults | iteration_overrides))
     steps = _STEPS[profile][task]
     vae = (
         {"vae_images": 20_000, "vae_steps": 20_000} if profile == "paper" else {"vae_images": 2_000, "vae_steps": 2_000}

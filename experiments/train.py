@@ -285,6 +285,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--num-envs", type=int, help="environments per seed (default 1: one robot)")
     parser.add_argument("--program", choices=("cycle", "step"), help="one program per cycle (default) or per env step")
     parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
+    parser.add_argument("--replay-capacity", type=int, help="override the profile's transitions per replay buffer")
+    parser.add_argument("--checkpoint-every", type=int, help="override the profile's cycles between checkpoints")
+    parser.add_argument(
+        "--conv-dtype", choices=("float32", "bfloat16"), help="what the convs multiply (default float32)"
+    )
     add_common_arguments(parser)
     args = parser.parse_args(argv)
     check_common_arguments(parser, args)
@@ -302,15 +307,15 @@ def resolve_profile(profile: str) -> str:
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    overrides = {
-        k: v
-        for k, v in (("num_envs", args.num_envs), ("program", args.program), ("reset_goal", args.reset_goal))
-        if v is not None
-    }
+    names = ("num_envs", "program", "reset_goal", "replay_capacity")
+    overrides = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
     config = make_run_config(resolve_profile(args.profile), args.task, args.method, **overrides)
     config = dataclasses.replace(config, seed=args.seed)
-    if args.env_steps is not None:
-        config = dataclasses.replace(config, env_steps=args.env_steps)
+    run_overrides = {name: getattr(args, name) for name in ("env_steps", "checkpoint_every")}
+    config = dataclasses.replace(config, **{k: v for k, v in run_overrides.items() if v is not None})
+    if args.conv_dtype is not None:
+        learner = dataclasses.replace(config.iteration.learner, conv_dtype=args.conv_dtype)
+        config = dataclasses.replace(config, iteration=dataclasses.replace(config.iteration, learner=learner))
     return config
 
 
