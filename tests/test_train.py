@@ -114,6 +114,18 @@ def test_bad_arguments_exit_with_one_message(argv, message, capsys):
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_overrides_reach_the_run_config():
+    argv = ["--task", "valve", "--method", "r3l", "--out", "x", "--profile", "paper", "--replay-capacity", "1000"]
+    argv += ["--checkpoint-every", "7", "--conv-dtype", "bfloat16", "--env-steps", "300"]
+    config = train.config_from_args(train.parse_args(argv))
+    assert (config.iteration.replay_capacity, config.checkpoint_every, config.env_steps) == (1000, 7, 300)
+    assert config.iteration.learner.conv_dtype == "bfloat16"
+    for flag in ("--replay-capacity", "--checkpoint-every", "--env-steps"):
+        bad = train.parse_args(["--task", "valve", "--method", "r3l", "--out", "x", flag, "0"])
+        with pytest.raises(ValueError, match=f"{flag[2:].replace('-', '_')} must be >= 1"):
+            train.config_from_args(bad)
+
+
 def test_goal_images_for_a_state_method_are_refused(tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
