@@ -22,9 +22,10 @@ ConvImpl = Literal["lax", "patches", "patches_conv"]
 # a grouped conv itself, slow on XLA:CPU).
 DEFAULT_CONV_IMPL: ConvImpl = "patches"
 # What the convs multiply: 'float32', or 'bfloat16' windows and kernels with float32 accumulation
-# (parameters, biases, everything after the conv trunks and all optimizer state stay float32). At
-# 10 vmapped seeds on a GPU the patch convs are bound by the bytes of their windows, which bfloat16
-# halves; on XLA:CPU bfloat16 matmuls are emulated and slower.
+# (parameters, biases, everything after the conv trunks and all optimizer state stay float32).
+# float32 is the default: on one H100 at 10 vmapped seeds bfloat16 made the task policy's update
+# 1.08x and the whole cycle 1.02x faster (benchmarks/results/*_bf16_h100.*), too little to trade
+# precision for; on a 2-core CPU it is no faster.
 ConvDtype = Literal["float32", "bfloat16"]
 
 
