@@ -10,7 +10,8 @@ where they are. Every figure's numbers are also written as CSV, every table as M
 - Fig. 7: evaluation measure against env steps per seed, one line per method: the mean over seeds
   with a 95 % percentile-bootstrap band; the final values (each run's last evaluation) as a table.
 - Fig. 4: env steps until the training-time measure of the task policy (mean over seeds, trailing
-  mean over `SMOOTHING_WINDOW` training records) first falls below `FIG4_THRESHOLD`, per SAC cell.
+  mean over `SMOOTHING_WINDOW` training records) first falls below `FIG4_THRESHOLD`, per SAC cell,
+  and the lowest value that smoothed measure reached (it ranks cells that never reach the threshold).
 - Fig. 5: training-time against evaluation measure of one reset-free single-goal method (`vice`).
 
 Nothing is written unless every run reads cleanly; figures are drawn in a temporary directory and
@@ -138,6 +139,12 @@ def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
     if values.shape[-1] < window:
         return values[..., :0]
     return np.lib.stride_tricks.sliding_window_view(values, window, axis=-1).mean(axis=-1)
+
+
+def lowest_smoothed(measure, window: int = SMOOTHING_WINDOW) -> float | None:
+    """The lowest trailing mean of `measure`, or None before the first full window."""
+    smoothed = trailing_mean(measure, window)
+    return float(np.nanmin(smoothed)) if smoothed.size and not np.all(np.isnan(smoothed)) else None
 
 
 def steps_to_threshold(steps, measure, threshold: float = FIG4_THRESHOLD, window: int = SMOOTHING_WINDOW):
@@ -356,6 +363,7 @@ class Fig4Cell:
     method: str
     run: Run | None
     steps: int | None  # env steps to the threshold; None: not reached, or no run
+    lowest: float | None = None  # the lowest smoothed training measure; None: no full window yet
 
     @property
     def outcome(self) -> str:
@@ -367,7 +375,8 @@ class Fig4Cell:
 def fig4_cell(method: str, run: Run | None) -> Fig4Cell:
     if run is None or run.training.empty:
         return Fig4Cell(method, run, None)
-    return Fig4Cell(method, run, steps_to_threshold(run.training.steps, run.training.values.mean(axis=0)))
+    measure = run.training.values.mean(axis=0)
+    return Fig4Cell(method, run, steps_to_threshold(run.training.steps, measure), lowest_smoothed(measure))
 
 
 # ---------------------------------------------------------------------------------------------- files
@@ -524,18 +533,23 @@ def fig4_markdown(cells: list[Fig4Cell]) -> str:
         steps_run = "–" if cell.run is None else _steps(cell.run.last_step)
         resets = "episodic" if method.resets == "episodic" else "reset-free"
         outcome = fig4_outcome_text(cell)
-        rows.append([method.observation, method.forward.extrinsic, resets, outcome, steps_run, f"`{cell.method}`"])
-    header = ["observation", "reward", "resets", f"env steps to < {FIG4_THRESHOLD}", "env steps run", "method"]
+        lowest = "–" if cell.lowest is None else _short(cell.lowest)
+        rows.append(
+            [method.observation, method.forward.extrinsic, resets, outcome, lowest, steps_run, f"`{cell.method}`"]
+        )
+    header = ["observation", "reward", "resets", f"env steps to < {FIG4_THRESHOLD}", "lowest smoothed measure"]
+    header += ["env steps run", "method"]
     return markdown_table(header, rows)
 
 
 def fig4_csv(cells: list[Fig4Cell]) -> str:
     rows = [
-        [cell.method, "" if cell.steps is None else cell.steps, cell.outcome,
+        [cell.method, "" if cell.steps is None else cell.steps, cell.outcome, _number(cell.lowest),
          "" if cell.run is None else cell.run.last_step, "" if cell.run is None else int(cell.run.complete)]
         for cell in cells
     ]  # fmt: skip
-    return csv_text(["method", "steps_to_threshold", "outcome", "env_steps_run", "complete"], rows)
+    header = ["method", "steps_to_threshold", "outcome", "lowest_training_measure", "env_steps_run", "complete"]
+    return csv_text(header, rows)
 
 
 def draw_fig4(task: str, cells: list[Fig4Cell]) -> Figure:
@@ -550,12 +564,13 @@ def draw_fig4(task: str, cells: list[Fig4Cell]) -> Figure:
         elif cell.outcome == "not reached":
             # The bar spans the steps the run had, hatched and hollow: the threshold lies beyond it.
             ax.bar(x, cell.run.last_step, facecolor="none", edgecolor=colour, hatch="//", linewidth=1.5)
-            label = "not\nreached" + ("\n(incomplete)" if not cell.run.complete else "")
+            label = "not\nreached" + ("" if cell.lowest is None else f"\nlowest {_short(cell.lowest)}")
+            label += "\n(incomplete)" if not cell.run.complete else ""
             ax.text(x, cell.run.last_step, label, ha="center", va="bottom", fontsize="small")
         else:
             ax.text(x, 0, "no run", ha="center", va="bottom", fontsize="small", color="grey")
     ax.set_xticks(range(len(cells)), [cell_label(methods.METHODS[c.method], "\n") for c in cells], fontsize="small")
-    ax.set_ylim(0, top * 1.2)
+    ax.set_ylim(0, top * 1.5)  # room for the labels above the bars and the legend above them
     ax.set_ylabel(f"env steps per seed to training measure < {FIG4_THRESHOLD}")
     ax.yaxis.set_major_formatter(EngFormatter(sep=""))
     ax.set_title(f"{TASK_TITLES.get(task, task)}: training-time {measure_label(task)}")
@@ -563,7 +578,7 @@ def draw_fig4(task: str, cells: list[Fig4Cell]) -> Figure:
         Patch(facecolor="grey", label="reached (env steps)"),
         Patch(facecolor="none", edgecolor="grey", hatch="//", label="not reached (bar: env steps run)"),
     ]
-    ax.legend(handles=legend, fontsize="small", loc="upper left")
+    ax.legend(handles=legend, fontsize="small", loc="upper center", ncol=2)
     ax.grid(axis="y", alpha=0.3)
     return figure
 

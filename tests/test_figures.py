@@ -85,7 +85,11 @@ def test_fig4_cells_outcomes():
         "sac_state_true_resets": run("sac_state_true_resets", np.r_[np.ones(5), np.zeros(15)]),
         "sac_pixels_vice_reset_free": run("sac_pixels_vice_reset_free", np.full(20, 0.5)),
     }
-    outcomes = {cell.method: cell.outcome for cell in figures.fig4_cells(runs)}
+    cells = {cell.method: cell for cell in figures.fig4_cells(runs)}
+    assert cells["sac_state_true_resets"].lowest == 0.0
+    assert cells["sac_pixels_vice_reset_free"].lowest == 0.5
+    assert cells["sac_pixels_true_resets"].lowest is None
+    outcomes = {method: cell.outcome for method, cell in cells.items()}
     assert len(outcomes) == 8 and set(outcomes) == {cell.name for cell in methods.FIG4_CELLS}
     assert outcomes["sac_state_true_resets"] == "reached"
     assert outcomes["sac_pixels_vice_reset_free"] == "not reached"
@@ -224,6 +228,8 @@ def test_fig4_outputs(sweep, drawn):
     assert rows["sac_pixels_vice_reset_free"]["steps_to_threshold"] == ""
     assert rows["sac_state_true_reset_free"]["complete"] == "0"
     assert rows["sac_pixels_true_resets"]["outcome"] == "no run"
+    assert rows["sac_pixels_true_resets"]["lowest_training_measure"] == ""
+    assert float(rows["sac_pixels_vice_reset_free"]["lowest_training_measure"]) > figures.FIG4_THRESHOLD
     table = (sweep / "figures/fig4_free_object.md").read_text()
     assert "1,450" in table and "not reached (incomplete)" in table and "no run" in table
 
