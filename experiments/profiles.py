@@ -8,7 +8,8 @@ Profiles:
   a quarter and a half of that cap.
 - `cpu`: what a 2-core CPU can run for the valve's five Fig. 7 methods with 10 seeds in under 3
   hours (measured: `python -m experiments.sweep --seeds 10 --tasks valve --profile cpu` took 79
-  minutes, from 10 minutes for VICE + VAE to 23 for R3L without VAE). Every change from
+  minutes, from 10 minutes for VICE + VAE to 23 for R3L without VAE; Fig. 4's eight cells on the
+  free object with 3 seeds took 63 minutes, 3 to 14 per cell). Every change from
   `paper`: 16x16 images instead of 32x32 (a quarter of the render and conv work; the valve's angle,
   the beads and the object's pose stay legible, see `envs.show`), conv trunks of 16 filters instead
   of 64, MLPs of 128 units instead of 512, a SAC batch of 128 and VICE and RND batches of 64, a
