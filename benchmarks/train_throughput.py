@@ -29,6 +29,7 @@ from experiments.profiles import PROFILES, make_run_config
 from r3l_jax import counters, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
+from r3l_jax.config import CONV_DTYPES
 
 
 def _seconds_per_call(run, calls: int) -> float:
@@ -117,7 +118,7 @@ def main() -> None:
     parser.add_argument("--programs", nargs="+", default=["cycle", "step"], choices=["cycle", "step"])
     parser.add_argument("--cycles", type=int, default=3, help="timed cycles per cell")
     parser.add_argument("--replay-capacity", type=int, default=20_000, help="small: throughput does not depend on it")
-    parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
+    parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=CONV_DTYPES)
     parser.add_argument("--out")
     args = parser.parse_args()
     if min(args.seeds) < 1 or args.cycles < 1:

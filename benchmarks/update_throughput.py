@@ -34,13 +34,21 @@ import jax.numpy as jnp
 from benchmarks.kernel_profile import format_kernels, top_kernels
 from r3l_jax import rnd, sac, vae, vice
 from r3l_jax import train_state as ts
-from r3l_jax.config import Config, ConvDtype, ConvImpl, ConvSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.config import (
+    CONV_DTYPES,
+    Config,
+    ConvDtype,
+    ConvImpl,
+    ConvSpec,
+    latent_obs_spec,
+    pixel_obs_spec,
+    state_obs_spec,
+)
 from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
 CONV_IMPLS: tuple[ConvImpl, ...] = ("lax", "patches", "patches_conv")
-CONV_DTYPES: tuple[ConvDtype, ...] = ("float32", "bfloat16")
 ROW = "{:36s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
 
 
@@ -351,9 +359,9 @@ def print_versus_first_variant(cases: list[Case], results: dict, seeds: int) -> 
             first.setdefault(c.base_name, c.name)
     pairs = [(c.name, first[c.base_name]) for c in cases if c.name in results and c.base_name in first]
     pairs = [(name, base) for name, base in pairs if name != base]
+    if pairs:
+        print(f"\nvs the case's first variant:          {'1 seed':>9s} {f'{seeds} seeds':>9s}")
     for name, base in pairs:
-        if name == pairs[0][0]:
-            print(f"\nvs the case's first variant:          {'1 seed':>9s} {f'{seeds} seeds':>9s}")
         one_ratio = results[name]["one_seed_steps_per_s"] / results[base]["one_seed_steps_per_s"]
         many_ratio = results[name][many] / results[base][many]
         label = f"{name} / {base.split('[')[1][:-1]}"

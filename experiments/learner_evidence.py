@@ -30,7 +30,7 @@ import numpy as np
 from experiments import point_mass
 from experiments.synthetic_images import clock_hand_images
 from r3l_jax import rnd, vae, vice
-from r3l_jax.config import Config, pixel_obs_spec
+from r3l_jax.config import CONV_DTYPES, Config, pixel_obs_spec
 
 GOAL_ANGLE_TOLERANCE = 0.15
 PROBE_TASKS = {"valve": ("angle",), "free_object": ("x", "y", "angle")}
@@ -223,7 +223,7 @@ def main() -> None:
     parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)
-    parser.add_argument("--conv-dtype", choices=["float32", "bfloat16"], default="float32")
+    parser.add_argument("--conv-dtype", choices=CONV_DTYPES, default="float32")
     args = parser.parse_args()
     use_tasks = args.images == "tasks" or (args.images == "auto" and importlib.util.find_spec("envs.goals"))
     config = Config(obs=pixel_obs_spec(32), conv_dtype=args.conv_dtype)

@@ -33,6 +33,7 @@ from envs.video import write_video
 from experiments.profiles import PROFILES, RunConfig, make_run_config
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
+from r3l_jax.config import CONV_DTYPES
 from r3l_jax.run_log import MetricsWriter, Progress, show_messages
 
 CONFIG_FILE = "config.json"
@@ -287,9 +288,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
     parser.add_argument("--replay-capacity", type=int, help="override the profile's transitions per replay buffer")
     parser.add_argument("--checkpoint-every", type=int, help="override the profile's cycles between checkpoints")
-    parser.add_argument(
-        "--conv-dtype", choices=("float32", "bfloat16"), help="what the convs multiply (default float32)"
-    )
+    parser.add_argument("--conv-dtype", choices=CONV_DTYPES, help="what the convs multiply (default float32)")
     add_common_arguments(parser)
     args = parser.parse_args(argv)
     check_common_arguments(parser, args)

@@ -8,7 +8,7 @@ where it changes results.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, get_args
 
 # How every 3x3 conv and transposed conv is computed (r3l_jax.networks): 'lax' is nn.Conv and
 # nn.ConvTranspose; 'patches' and 'patches_conv' take each output pixel's window (by strided slices,
@@ -27,6 +27,7 @@ DEFAULT_CONV_IMPL: ConvImpl = "patches"
 # 1.08x and the whole cycle 1.02x faster (benchmarks/results/*_bf16_h100.*), too little to trade
 # precision for; on a 2-core CPU it is no faster.
 ConvDtype = Literal["float32", "bfloat16"]
+CONV_DTYPES: tuple[ConvDtype, ...] = get_args(ConvDtype)
 
 
 @dataclasses.dataclass(frozen=True)

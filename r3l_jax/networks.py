@@ -195,8 +195,7 @@ def conv3x3(
     checkpoint written with one impl must load into the other.
     """
     if conv.impl == "lax":
-        # float32 accumulation and outputs, as PatchConv's: bfloat16 outputs round the sums of the
-        # bias gradient over every pixel by up to 25 %.
+        # float32 accumulation and outputs, as PatchConv's, so both impls round the same things.
         args = dict(strides=(strides, strides), padding="SAME", dtype=conv.dtype, name=name)
         if transposed:
             return nn.ConvTranspose(features, (3, 3), preferred_element_type=jnp.float32, **args)
@@ -216,7 +215,7 @@ class ConvTrunk(nn.Module):
         x = pixels_to_signed_unit(pixels)
         for i, features in enumerate(self.filters):
             x = nn.leaky_relu(conv3x3(features, 2, self.conv, name=f"Conv_{i}")(x))
-        return x.reshape(x.shape[:-3] + (-1,)).astype(jnp.float32)
+        return x.reshape(x.shape[:-3] + (-1,))
 
 
 class MLP(nn.Module):

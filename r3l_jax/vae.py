@@ -83,7 +83,7 @@ class VAE(nn.Module):
         x = nn.leaky_relu(self.from_latent(z)).reshape(z.shape[:-1] + self.base_shape)
         for deconv in self.deconvs:
             x = nn.leaky_relu(deconv(x))
-        return self.to_logits(x).astype(jnp.float32)
+        return self.to_logits(x)
 
     def __call__(self, pixels: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         mean, log_var = self.encode(pixels)
