@@ -3,7 +3,9 @@
 For each image size (16, 32, 64), rays per pixel (1, and 4x4 supersampling as R3L's 128x128
 render of a 32x32 image) and batch size, this times, in one run on one device:
 
-* ``jax_raycast``: ``envs.render.make_renderer``, jitted and vmapped over the batch;
+* ``jax_raycast``: ``envs.render.make_renderer(impl="xla")``, jitted and vmapped over the batch;
+* ``jax_tiles``: the same renderer as one GPU kernel over tiles of rays that culls the geoms
+  outside each tile (``impl="tiles"``, ``envs.render_tiles``; GPU runs only, where it is the default);
 * ``mjx_ray``: one ``mjx.ray`` per ray, vmapped over rays and batch, each ray coloured with its
   hit geom's rgba and box-filtered like ours (no lighting: less work than ours);
 * ``opengl``: ``mujoco.Renderer`` frame by frame (CPU only, through OSMesa), rendering
@@ -44,6 +46,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from envs import render_tiles  # noqa: E402
 from envs.render import BACKGROUND_RGB, Camera, camera_rays, make_renderer  # noqa: E402
 from envs.render_check import load_scene, random_qpos  # noqa: E402
 
@@ -52,6 +55,8 @@ SUPERSAMPLES = (1, 4)
 BATCHES = (1, 10, 1000, 4096)
 QUICK_BATCHES = (1, 10)
 OPENGL_MAX_FRAMES = 100
+OURS = ("jax_tiles", "jax_raycast")
+METHODS = (*OURS, "mjx_ray", "opengl")
 
 
 def random_poses(mj_model: mujoco.MjModel, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -193,10 +198,10 @@ def run(
     for size in sizes:
         for supersample in supersamples:
             setting = {"size": size, "supersample": supersample, "rays_per_pixel": supersample**2}
-            methods = {
-                "jax_raycast": make_renderer(mj_model, camera, size, supersample),
-                "mjx_ray": make_mjx_ray_renderer(mj_model, camera, size, supersample),
-            }
+            methods = {"jax_raycast": make_renderer(mj_model, camera, size, supersample, impl="xla")}
+            if not on_cpu and render_tiles.supports(size, supersample):
+                methods["jax_tiles"] = make_renderer(mj_model, camera, size, supersample, impl="tiles")
+            methods["mjx_ray"] = make_mjx_ray_renderer(mj_model, camera, size, supersample)
             for method, render in methods.items():
                 for batch in batches:
                     record(
@@ -239,19 +244,27 @@ def run(
     }
 
 
+def _comparisons(methods) -> list[tuple[str, str]]:
+    """(ours, versus) pairs: each of our renderers against every method listed after it."""
+    order = [m for m in METHODS if m in methods]
+    return [(a, b) for i, a in enumerate(order) if a in OURS for b in order[i + 1 :]]
+
+
 def speedups(rows: list[dict]) -> list[dict]:
-    """jax_raycast frames/s over each other method's, at equal size, rays per pixel and batch."""
-    ours = {(r["size"], r["supersample"], r["batch"]): r["frames_per_s"] for r in rows if r["method"] == "jax_raycast"}
+    """Each of our renderers' frames/s over each later method's, at equal size, rays per pixel and batch."""
+    fps = {(r["method"], r["size"], r["supersample"], r["batch"]): r["frames_per_s"] for r in rows}
     return [
         {
-            "versus": r["method"],
-            "size": r["size"],
-            "supersample": r["supersample"],
-            "batch": r["batch"],
-            "speedup": ours[r["size"], r["supersample"], r["batch"]] / r["frames_per_s"],
+            "method": ours,
+            "versus": versus,
+            "size": size,
+            "supersample": supersample,
+            "batch": batch,
+            "speedup": fps[ours, size, supersample, batch] / fps[versus, size, supersample, batch],
         }
-        for r in rows
-        if r["method"] != "jax_raycast"
+        for ours, versus in _comparisons({r["method"] for r in rows})
+        for method, size, supersample, batch in fps
+        if method == versus and (ours, size, supersample, batch) in fps
     ]
 
 
@@ -265,27 +278,16 @@ def _format_row(row: dict) -> str:
 def table(report: dict) -> str:
     """Markdown table: frames/s per method, and our speed-up over each other method."""
     by_key = {(r["method"], r["size"], r["supersample"], r["batch"]): r["frames_per_s"] for r in report["rows"]}
-    methods = sorted({r["method"] for r in report["rows"]}, key=["jax_raycast", "mjx_ray", "opengl"].index)
-    others = [m for m in methods if m != "jax_raycast"]
-    header = ["size", "rays/px", "batch", *[f"{m} fps" for m in methods], *[f"x {m}" for m in others]]
+    methods = [m for m in METHODS if m in {r["method"] for r in report["rows"]}]
+    pairs = _comparisons(methods)
+    header = ["size", "rays/px", "batch", *[f"{m} fps" for m in methods], *[f"{a} / {b}" for a, b in pairs]]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for size, supersample, batch in sorted({k[1:] for k in by_key}):
         fps = [by_key.get((m, size, supersample, batch)) for m in methods]
-        ours = by_key[("jax_raycast", size, supersample, batch)]
-        ratios = [by_key.get((m, size, supersample, batch)) for m in others]
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    f"{size}",
-                    f"{supersample**2}",
-                    f"{batch}",
-                    *[f"{f:,.0f}" if f else "-" for f in fps],
-                    *[f"{ours / r:.1f}" if r else "-" for r in ratios],
-                ]
-            )
-            + " |"
-        )
+        ratios = [[by_key.get((m, size, supersample, batch)) for m in pair] for pair in pairs]
+        cells = [f"{size}", f"{supersample**2}", f"{batch}", *[f"{f:,.0f}" if f else "-" for f in fps]]
+        cells += [f"{a / b:.1f}" if a and b else "-" for a, b in ratios]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

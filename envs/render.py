@@ -132,9 +132,14 @@ def _scale(a: Vec, factors) -> Vec:
     return tuple(x * f for x, f in zip(a, factors, strict=True))
 
 
-def _into_frame(rotation: jax.Array, vector: Vec) -> Vec:
-    """``R^T x`` for rotations (..., 3, 3) and a vector broadcastable against ``rotation[..., 0, 0]``."""
-    return tuple(_dot([rotation[..., j, i] for j in range(3)], vector) for i in range(3))
+def _rows(rotation) -> tuple[Vec, Vec, Vec]:
+    """The entries of rotations (..., 3, 3) as rows of a 3x3 nested tuple: ``rows[j][i] = R[..., j, i]``."""
+    return tuple(tuple(rotation[..., j, i] for i in range(3)) for j in range(3))
+
+
+def _into_frame(rows: tuple[Vec, Vec, Vec], vector: Vec) -> Vec:
+    """``R^T x`` for a rotation given as rows (``_rows``) and a vector broadcastable against its entries."""
+    return tuple(_dot([rows[j][i] for j in range(3)], vector) for i in range(3))
 
 
 def _cross(a: Vec, b: Vec) -> Vec:
@@ -150,11 +155,12 @@ def _ball_entry(a, b, cross_squared, c, radius_squared) -> jax.Array:
     return jnp.where(hit, c / (jnp.sqrt(jnp.maximum(discriminant, 0)) - b), jnp.inf)
 
 
-# Entry distances (k, r) into the k geoms of one type, inf on a miss: m is the camera minus
-# each geom's centre (Vec of (k, 1)), rotation (k, 1, 3, 3) the geom frames, size (k, 1, 3)
-# their MuJoCo sizes, d the r unit ray directions (Vec of (1, r)); all in the world frame.
-# Rays are the minor axis so that XLA vectorizes over them; per-geom terms are written apart
-# from per-ray ones, which are mostly dot products with d.
+# Entry distances into geoms of one type, inf on a miss: m is the camera minus each geom's centre
+# (a Vec), rotation the geom frames (as ``_rows``), size their MuJoCo sizes (numpy, last axis 3),
+# d the unit ray directions (a Vec); all in the world frame and broadcast against each other.
+# The XLA caster tests k geoms at once (m of (k, 1), d of (1, r): rays on the minor axis, so that
+# XLA vectorizes over them), the tile kernel one geom at a time (m scalars, d a tile of rays).
+# Per-geom terms are written apart from per-ray ones, which are mostly dot products with d.
 def _plane_entry(m, rotation, size, d):
     p, v = _into_frame(rotation, m), _into_frame(rotation, d)
     t = -p[2] / v[2]
@@ -184,7 +190,7 @@ def _capsule_entry(m, rotation, size, d):
     that line is (d . (u x w)) / |d across u|). Where the ray enters the infinite cylinder
     beyond an end, or starts inside it, only that end's ball can be hit first: one ball test."""
     radius_squared, half_length = size[..., 0] ** 2, size[..., 1]
-    axis = tuple(rotation[..., i, 2] for i in range(3))
+    axis = tuple(rotation[i][2] for i in range(3))
     along = _dot(m, axis)
     offset = tuple(m_i - along * u_i for m_i, u_i in zip(m, axis, strict=True))
     d_along = _dot(d, axis)
@@ -226,9 +232,29 @@ def _normal_coefficients(geom_type: int, size: np.ndarray) -> np.ndarray:
 
 
 def _box_normal(q, size):
-    scaled = [jnp.abs(q_i) / size[:, i] for i, q_i in enumerate(q)]
+    scaled = [jnp.abs(q_i) / size[..., i] for i, q_i in enumerate(q)]
     largest = jnp.maximum(scaled[0], jnp.maximum(scaled[1], scaled[2]))
-    return tuple(jnp.where(s == largest, jnp.sign(q_i), 0.0) for s, q_i in zip(scaled, q, strict=True))
+    # On the face of the largest scaled coordinate q_i is not 0, so its sign is +-1.
+    return tuple(jnp.where(s == largest, jnp.where(q_i < 0, -1.0, 1.0), 0.0) for s, q_i in zip(scaled, q, strict=True))
+
+
+def _surface_normal(point: Vec, segment, curvature, constant) -> Vec:
+    """The unnormalized outward normal at a geom-frame surface point of a non-box geom, from its
+    ``_normal_coefficients`` (segment, curvature and constant, each a Vec)."""
+    return tuple((q - jnp.clip(q, -half, half)) * k + c
+                 for q, half, k, c in zip(point, segment, curvature, constant, strict=True))
+
+
+def _brightness(normal: Vec, light: Vec, point: Vec, checkered) -> jax.Array:
+    """Ambient plus Lambert term at a surface point (geom frame: normal, light and point), darkened
+    on every other floor cell where ``checkered`` (a bool or bool array) holds."""
+    cosine = _dot(normal, light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
+    brightness = AMBIENT + DIFFUSE * jnp.maximum(cosine, 0)
+    if checkered is False:
+        return brightness
+    cells = jnp.floor(point[0] / CHECKER_CELL_M) + jnp.floor(point[1] / CHECKER_CELL_M)
+    dark = checkered & (cells - 2 * jnp.floor(cells / 2) == 1)
+    return jnp.where(dark, CHECKER_DARKENING * brightness, brightness)
 
 
 _ENTRY = {PLANE: _plane_entry, SPHERE: _sphere_entry, CAPSULE: _capsule_entry,
@@ -249,7 +275,7 @@ def _pose_scene(groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray) 
     geom_xmat = jnp.reshape(geom_xmat, (-1, 3, 3))
     positions = [geom_xpos[g.ids] for g in groups]
     rotations = [geom_xmat[g.ids] for g in groups]
-    cameras = [_into_frame(r, tuple(origin[i] - x[:, i] for i in range(3)))
+    cameras = [_into_frame(_rows(r), tuple(origin[i] - x[:, i] for i in range(3)))
                for x, r in zip(positions, rotations, strict=True)]
     return _Scene(positions, rotations, cameras)
 
@@ -259,8 +285,8 @@ def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, o
     miss, and the index (r,) of the hit geom among all groups' geoms."""
     rays = tuple(d[None, :] for d in directions)
     distances = jnp.concatenate(
-        [_ENTRY[g.geom_type](tuple(origin[i] - x[:, i, None] for i in range(3)), r[:, None], g.size[:, None],
-                             rays)
+        [_ENTRY[g.geom_type](tuple(origin[i] - x[:, i, None] for i in range(3)), _rows(r[:, None]),
+                             g.size[:, None], rays)
          for g, x, r in zip(groups, scene.positions, scene.rotations, strict=True)])
     nearest = jnp.argmin(distances, axis=0)
     if jax.default_backend() == "cpu":  # XLA:CPU: reading the minimum back is 3x faster than a min
@@ -273,10 +299,9 @@ def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, c
 
     Works in the hit geom's frame (the light too), with each ray's geom data fetched by one
     gather from a per-frame table and one from a constant table."""
-    light = np.asarray(LIGHT_DIRECTION, np.float32) / np.linalg.norm(LIGHT_DIRECTION)
     rotations = jnp.concatenate(scene.rotations)
     cameras = jnp.stack([jnp.concatenate(c) for c in zip(*scene.cameras, strict=True)], -1)
-    lights = jnp.stack(_into_frame(rotations, tuple(light)), -1)
+    lights = jnp.stack(_into_frame(_rows(rotations), tuple(_light_direction())), -1)
     posed = jnp.concatenate([rotations.reshape(-1, 9), cameras, lights], -1)
     fixed = np.concatenate([np.concatenate([g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type),
                                             _normal_coefficients(g.geom_type, g.size)], -1) for g in groups])
@@ -287,20 +312,18 @@ def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, c
     segment, curvature, constant = fixed[:, 7:10].T, fixed[:, 10:13].T, fixed[:, 13:16].T
     hit = jnp.isfinite(distance)
     travel = jnp.where(hit, distance, 0)
-    local_directions = _into_frame(rotation, tuple(directions))
+    local_directions = _into_frame(_rows(rotation), tuple(directions))
     point = tuple(c + travel * d for c, d in zip(camera, local_directions, strict=True))
-    normal = tuple((q - jnp.clip(q, -half, half)) * k + c
-                   for q, half, k, c in zip(point, segment, curvature, constant, strict=True))
+    normal = _surface_normal(point, segment, curvature, constant)
     if any(g.geom_type == BOX for g in groups):
         box_normal = _box_normal(point, size)
         normal = tuple(jnp.where(geom_type == BOX, b, n) for b, n in zip(box_normal, normal, strict=True))
-    cosine = _dot(normal, local_light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-24))
-    brightness = AMBIENT + DIFFUSE * jnp.maximum(cosine, 0)
-    if checker_floor:
-        cells = jnp.floor(point[0] / CHECKER_CELL_M) + jnp.floor(point[1] / CHECKER_CELL_M)
-        dark = (geom_type == PLANE) & (cells - 2 * jnp.floor(cells / 2) == 1)
-        brightness = jnp.where(dark, CHECKER_DARKENING * brightness, brightness)
+    brightness = _brightness(normal, tuple(local_light), point, checker_floor and geom_type == PLANE)
     return jnp.where(hit[:, None], rgb * brightness[:, None], np.asarray(BACKGROUND_RGB, np.float32))
+
+
+def _light_direction() -> np.ndarray:
+    return np.asarray(LIGHT_DIRECTION, np.float32) / np.linalg.norm(LIGHT_DIRECTION)
 
 
 def _camera_arrays(camera: Camera, resolution: int) -> tuple[np.ndarray, np.ndarray]:
@@ -315,57 +338,97 @@ def _subset(groups: list[_Geoms], keep: np.ndarray) -> list[_Geoms]:
     return [_Geoms(g.geom_type, g.ids[k], g.size[k], g.rgb[k]) for g, k in parts if k.any()]
 
 
-def _make_caster(mj_model: mujoco.MjModel, camera: Camera, resolution: int, checker_floor: bool):
-    """``cast(geom_xpos, geom_xmat) -> (distance (r,), geom id (r,), linear rgb (r, 3))`` for the
-    ``resolution^2`` rays of ``camera``, rows first; misses give inf, -1 and the background.
+def _cast_groups(groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray, directions: np.ndarray,
+                 checker_floor: bool):
+    """Distance (r,), geom id (r,) and linear rgb (r, 3) of the nearest of ``groups`` along each ray."""
+    if not groups:
+        return (jnp.full(directions.shape[1], jnp.inf), jnp.full(directions.shape[1], -1, jnp.int32),
+                jnp.broadcast_to(np.asarray(BACKGROUND_RGB, np.float32), (directions.shape[1], 3)))
+    scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
+    distance, nearest = _nearest_hits(groups, scene, directions, origin)
+    geom_ids = jnp.asarray(np.concatenate([g.ids for g in groups]), jnp.int32)
+    geom_id = jnp.where(jnp.isfinite(distance), jnp.take(geom_ids, nearest, mode="clip"), -1)
+    return distance, geom_id, _shade(groups, scene, directions, distance, nearest, checker_floor)
 
-    Geoms welded to the world never move: they are cast and shaded once, here, at the model's
-    pose (their entries in the arguments are not read), so each frame tests moving geoms only."""
+
+@dataclasses.dataclass(frozen=True)
+class _Rays:
+    """The ``resolution^2`` rays of a camera through a model, rows first: origin (3,) and unit
+    directions (3, r); the visible geoms that move; and what the rays hit of the geoms welded to
+    the world: distance (r,), geom id (r,) and linear rgb (r, 3), inf, -1 and the background on a miss."""
+
+    origin: np.ndarray
+    directions: np.ndarray
+    moving: list[_Geoms]
+    static_distance: np.ndarray
+    static_id: np.ndarray
+    static_rgb: np.ndarray
+
+
+def _prepare_rays(mj_model: mujoco.MjModel, camera: Camera, resolution: int, checker_floor: bool) -> _Rays:
+    """Geoms welded to the world never move: they are cast and shaded once, here, at the model's
+    pose, so each frame tests moving geoms only."""
     groups = _visible_geoms(mj_model)
     origin, directions = _camera_arrays(camera, resolution)
     welded = mj_model.body_weldid[mj_model.geom_bodyid] == 0
-    static, moving = _subset(groups, welded), _subset(groups, ~welded)
-
-    def cast_groups(groups, geom_xpos, geom_xmat):
-        if not groups:
-            return (jnp.full(directions.shape[1], jnp.inf), jnp.full(directions.shape[1], -1, jnp.int32),
-                    jnp.broadcast_to(np.asarray(BACKGROUND_RGB, np.float32), (directions.shape[1], 3)))
-        scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
-        distance, nearest = _nearest_hits(groups, scene, directions, origin)
-        geom_ids = jnp.asarray(np.concatenate([g.ids for g in groups]), jnp.int32)
-        geom_id = jnp.where(jnp.isfinite(distance), jnp.take(geom_ids, nearest, mode="clip"), -1)
-        return distance, geom_id, _shade(groups, scene, directions, distance, nearest, checker_floor)
-
     model_pose = mujoco.MjData(mj_model)
     mujoco.mj_kinematics(mj_model, model_pose)
+    cast_static = functools.partial(_cast_groups, _subset(groups, welded), origin=origin, directions=directions,
+                                    checker_floor=checker_floor)
     with jax.ensure_compile_time_eval():
-        static_hits = [np.asarray(x) for x in jax.jit(functools.partial(cast_groups, static))(
+        static_hits = [np.asarray(x) for x in jax.jit(cast_static)(
             model_pose.geom_xpos.astype(np.float32), model_pose.geom_xmat.astype(np.float32))]
+    return _Rays(origin, directions, _subset(groups, ~welded), *static_hits)
+
+
+def _make_caster(mj_model: mujoco.MjModel, camera: Camera, resolution: int, checker_floor: bool):
+    """``cast(geom_xpos, geom_xmat) -> (distance (r,), geom id (r,), linear rgb (r, 3))`` for the
+    ``resolution^2`` rays of ``camera``, rows first; misses give inf, -1 and the background.
+    The entries of geoms welded to the world are not read (see ``_prepare_rays``)."""
+    rays = _prepare_rays(mj_model, camera, resolution, checker_floor)
 
     def cast(geom_xpos: jax.Array, geom_xmat: jax.Array):
-        distance, geom_id, rgb = cast_groups(moving, geom_xpos, geom_xmat)
-        static_distance, static_id, static_rgb = static_hits
-        nearer = static_distance < distance
-        return (jnp.where(nearer, static_distance, distance), jnp.where(nearer, static_id, geom_id),
-                jnp.where(nearer[:, None], static_rgb, rgb))
+        distance, geom_id, rgb = _cast_groups(rays.moving, geom_xpos, geom_xmat, rays.origin, rays.directions,
+                                              checker_floor)
+        nearer = rays.static_distance < distance
+        return (jnp.where(nearer, rays.static_distance, distance), jnp.where(nearer, rays.static_id, geom_id),
+                jnp.where(nearer[:, None], rays.static_rgb, rgb))
 
     return cast
 
 
+def _quantize(rgb: jax.Array) -> jax.Array:
+    return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
+
+
+RENDER_IMPLS = ("auto", "xla", "tiles")
+
+
 def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
-                  checker_floor: bool = True) -> Callable[[jax.Array, jax.Array], jax.Array]:
+                  checker_floor: bool = True, impl: str = "auto") -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Builds ``render(geom_xpos f32[ngeom, 3], geom_xmat f32[ngeom, 3, 3] or [ngeom, 9]) ->
     uint8[size, size, 3]``, a pure function (jit, vmap and scan it freely).
 
     Each output pixel averages ``supersample x supersample`` rays (a box filter), so the
-    default renders 128x128 rays for a 32x32 image."""
+    default renders 128x128 rays for a 32x32 image. ``impl``: 'xla', the caster of this module;
+    'tiles', the same rays and shading as one GPU kernel over tiles of rays that skips the geoms
+    outside each tile (``envs.render_tiles``; off a GPU it is interpreted, for tests); 'auto',
+    tiles on a GPU where the image size and supersampling allow it, else xla."""
     if size < 1 or supersample < 1:
         raise ValueError(f"size and supersample must be positive, got {size} and {supersample}")
+    if impl not in RENDER_IMPLS:
+        raise ValueError(f"unknown renderer impl {impl!r}; valid: {', '.join(RENDER_IMPLS)}")
+    from envs import render_tiles  # it builds on this module
+
+    if impl == "auto":
+        impl = "tiles" if jax.default_backend() == "gpu" and render_tiles.supports(size, supersample) else "xla"
+    if impl == "tiles":
+        return render_tiles.make_tiled_renderer(mj_model, camera, size, supersample, checker_floor)
     cast = _make_caster(mj_model, camera, size * supersample, checker_floor)
 
     def render(geom_xpos: jax.Array, geom_xmat: jax.Array) -> jax.Array:
         rgb = cast(geom_xpos, geom_xmat)[2].reshape(size, supersample, size, supersample, 3).mean(axis=(1, 3))
-        return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
+        return _quantize(rgb)
 
     return render
 

@@ -31,6 +31,7 @@ from r3l_jax.config import Config, tiny
 from r3l_jax.iteration import IterationConfig, default_learner
 
 PROFILES = ("paper", "cpu", "smoke")
+EVALUATIONS_PER_RUN = 20
 CPU_IMAGE_SIZE = 16  # the valve's angle, each bead and the object's pose stay legible (envs.show)
 
 
@@ -57,6 +58,10 @@ _STEPS = {
     "paper": {"valve": 1_000_000, "beads": 1_000_000, "free_object": 2_000_000},
     "cpu": {"valve": 15_000, "beads": 15_000, "free_object": 30_000},
 }
+
+
+def evaluation_interval(env_steps: int) -> int:
+    return max(env_steps // EVALUATIONS_PER_RUN, 1)
 
 
 def _cpu_learner(task: str) -> Config:
@@ -99,4 +104,4 @@ def make_run_config(profile: str, task: str, method: str, **iteration_overrides)
     vae = (
         {"vae_images": 20_000, "vae_steps": 20_000} if profile == "paper" else {"vae_images": 2_000, "vae_steps": 2_000}
     )
-    return RunConfig(iteration, env_steps=steps, eval_every=max(steps // 20, 1), checkpoint_every=100, **vae)
+    return RunConfig(iteration, env_steps=steps, eval_every=evaluation_interval(steps), checkpoint_every=100, **vae)

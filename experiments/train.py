@@ -30,7 +30,7 @@ import numpy as np
 import envs
 from envs import goals as goal_data
 from envs.video import write_video
-from experiments.profiles import PROFILES, RunConfig, make_run_config
+from experiments.profiles import EVALUATIONS_PER_RUN, PROFILES, RunConfig, evaluation_interval, make_run_config
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.config import CONV_DTYPES
@@ -283,6 +283,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
     parser.add_argument("--goal-images", help="a folder of your own goal photos (PNG/JPEG) for the task's classifier")
     parser.add_argument("--env-steps", type=int, help="override the profile's env steps per seed")
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        help=f"env steps per seed between evaluations (default: {EVALUATIONS_PER_RUN} evaluations per run)",
+    )
     parser.add_argument("--num-envs", type=int, help="environments per seed (default 1: one robot)")
     parser.add_argument("--program", choices=("cycle", "step"), help="one program per cycle (default) or per env step")
     parser.add_argument("--reset-goal", type=int, help="which reset state a reset controller learns toward")
@@ -310,7 +315,9 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     overrides = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
     config = make_run_config(resolve_profile(args.profile), args.task, args.method, **overrides)
     config = dataclasses.replace(config, seed=args.seed)
-    run_overrides = {name: getattr(args, name) for name in ("env_steps", "checkpoint_every")}
+    run_overrides = {name: getattr(args, name) for name in ("env_steps", "eval_every", "checkpoint_every")}
+    if args.env_steps is not None and args.eval_every is None:
+        run_overrides["eval_every"] = evaluation_interval(args.env_steps)
     config = dataclasses.replace(config, **{k: v for k, v in run_overrides.items() if v is not None})
     if args.conv_dtype is not None:
         learner = dataclasses.replace(config.iteration.learner, conv_dtype=args.conv_dtype)

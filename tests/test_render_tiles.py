@@ -1,0 +1,74 @@
+"""The tile kernel (interpreted off a GPU): the XLA caster's images, and a cull that skips only
+geoms no ray of the tile hits."""
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from benchmarks.render_throughput import random_poses
+from envs import render, render_tiles
+from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene
+
+
+@pytest.fixture(scope="module")
+def dclaw_like():
+    mj_model = dclaw_like_scene()
+    return mj_model, DCLAW_LIKE_CAMERA, random_poses(mj_model, 3)
+
+
+def _images(mj_model, camera, poses, size, supersample, impl):
+    return np.asarray(jax.jit(jax.vmap(render.make_renderer(mj_model, camera, size, supersample, impl=impl)))(*poses))
+
+
+@pytest.mark.parametrize(("size", "supersample"), [(16, 1), (16, 2), (16, 4)])
+def test_tiles_render_the_xla_casters_images(dclaw_like, size, supersample):
+    mj_model, camera, poses = dclaw_like
+    tiles = _images(mj_model, camera, poses, size, supersample, "tiles")
+    np.testing.assert_array_equal(tiles, _images(mj_model, camera, poses, size, supersample, "xla"))
+    assert len(np.unique(tiles.reshape(-1, 3), axis=0)) > 10  # a scene, not a blank
+
+
+@pytest.mark.parametrize("task", list(envs.TASKS))
+def test_tiles_render_every_tasks_images(task):
+    env = envs.load(task)
+    poses = random_poses(env.mj_model, 2)
+    np.testing.assert_array_equal(
+        _images(env.mj_model, env.task.camera, poses, 16, 2, "tiles"),
+        _images(env.mj_model, env.task.camera, poses, 16, 2, "xla"),
+    )
+
+
+def test_the_cull_skips_most_geoms_and_no_geom_a_tile_hits():
+    env = envs.load("valve")
+    size, supersample = 32, 4
+    scene = render_tiles.TiledScene(env.mj_model, env.task.camera, size, supersample, checker_floor=True)
+    xpos, xmat = random_poses(env.mj_model, 4)
+    meets = np.asarray(jax.vmap(scene.frame_inputs)(xpos, xmat)[1])[..., : len(scene.geoms)]
+    assert meets.mean() < 0.5
+    cast = render._make_caster(env.mj_model, env.task.camera, size * supersample, checker_floor=True)
+    hit_ids = render_tiles._to_tiles(np.asarray(jax.vmap(cast)(xpos, xmat)[1]), size, supersample)
+    moving_ids = np.concatenate([g.ids for g in scene.moving])
+    for g, geom_id in enumerate(moving_ids):
+        hit_in_tile = (hit_ids == geom_id).any(axis=(-2, -1))
+        assert not (hit_in_tile & (meets[..., g] == 0)).any(), f"geom {geom_id} culled from a tile it shows in"
+
+
+def test_tiles_and_back_is_the_identity():
+    size, supersample = 32, 4
+    rows_first = np.arange((size * supersample) ** 2)
+    tiled = render_tiles._to_tiles(rows_first, size, supersample)
+    assert tiled.shape == (64, 16, 16)
+    # a tile's first sub-pixel of each pixel, back in image order, is the image at one ray per pixel
+    first = render_tiles._from_tiles(tiled[:, 0, :], size, supersample)
+    np.testing.assert_array_equal(first, rows_first.reshape(size, supersample, size, supersample)[:, 0, :, 0])
+
+
+def test_layouts_the_tiles_cannot_take_are_refused_and_auto_falls_back(dclaw_like):
+    mj_model, camera, _ = dclaw_like
+    assert not render_tiles.supports(16, 3) and not render_tiles.supports(18, 4)
+    with pytest.raises(ValueError, match="supersample"):
+        render.make_renderer(mj_model, camera, 16, 3, impl="tiles")
+    with pytest.raises(ValueError, match="impl"):
+        render.make_renderer(mj_model, camera, 16, 2, impl="opengl")
+    assert render.make_renderer(mj_model, camera, 16, 3)  # auto: the XLA caster
