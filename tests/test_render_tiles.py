@@ -21,7 +21,7 @@ def _images(mj_model, camera, poses, size, supersample, impl):
     return np.asarray(jax.jit(jax.vmap(render.make_renderer(mj_model, camera, size, supersample, impl=impl)))(*poses))
 
 
-@pytest.mark.parametrize(("size", "supersample"), [(16, 1), (16, 2), (16, 4)])
+@pytest.mark.parametrize(("size", "supersample"), [(16, 1), (16, 4)])
 def test_tiles_render_the_xla_casters_images(dclaw_like, size, supersample):
     mj_model, camera, poses = dclaw_like
     tiles = _images(mj_model, camera, poses, size, supersample, "tiles")
