@@ -5,7 +5,7 @@ render of a 32x32 image) and batch size, this times, in one run on one device:
 
 * ``jax_raycast``: ``envs.render.make_renderer(impl="xla")``, jitted and vmapped over the batch;
 * ``jax_tiles``: the same renderer as one GPU kernel over tiles of rays that culls the geoms
-  outside each tile (``impl="tiles"``, ``envs.render_tiles``; GPU runs only, where it is the default);
+  outside each tile (``impl="tiles"``, ``envs.render_tiles``; GPU runs only);
 * ``mjx_ray``: one ``mjx.ray`` per ray, vmapped over rays and batch, each ray coloured with its
   hit geom's rgba and box-filtered like ours (no lighting: less work than ours);
 * ``opengl``: ``mujoco.Renderer`` frame by frame (CPU only, through OSMesa), rendering

@@ -401,28 +401,26 @@ def _quantize(rgb: jax.Array) -> jax.Array:
     return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
 
 
-RENDER_IMPLS = ("auto", "xla", "tiles")
+RENDER_IMPLS = ("xla", "tiles")
 
 
 def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
-                  checker_floor: bool = True, impl: str = "auto") -> Callable[[jax.Array, jax.Array], jax.Array]:
+                  checker_floor: bool = True, impl: str = "xla") -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Builds ``render(geom_xpos f32[ngeom, 3], geom_xmat f32[ngeom, 3, 3] or [ngeom, 9]) ->
     uint8[size, size, 3]``, a pure function (jit, vmap and scan it freely).
 
     Each output pixel averages ``supersample x supersample`` rays (a box filter), so the
-    default renders 128x128 rays for a 32x32 image. ``impl``: 'xla', the caster of this module;
-    'tiles', the same rays and shading as one GPU kernel over tiles of rays that skips the geoms
-    outside each tile (``envs.render_tiles``; off a GPU it is interpreted, for tests); 'auto',
-    tiles on a GPU where the image size and supersampling allow it, else xla."""
+    default renders 128x128 rays for a 32x32 image. ``impl``: 'xla', the caster of this module,
+    on every backend; 'tiles', the same rays and shading as one GPU kernel over tiles of rays that
+    skips the geoms outside each tile (``envs.render_tiles``; off a GPU it is interpreted, for
+    tests). 'tiles' is not the default on a GPU until a GPU run has measured it against 'xla'."""
     if size < 1 or supersample < 1:
         raise ValueError(f"size and supersample must be positive, got {size} and {supersample}")
     if impl not in RENDER_IMPLS:
         raise ValueError(f"unknown renderer impl {impl!r}; valid: {', '.join(RENDER_IMPLS)}")
-    from envs import render_tiles  # it builds on this module
-
-    if impl == "auto":
-        impl = "tiles" if jax.default_backend() == "gpu" and render_tiles.supports(size, supersample) else "xla"
     if impl == "tiles":
+        from envs import render_tiles  # it builds on this module
+
         return render_tiles.make_tiled_renderer(mj_model, camera, size, supersample, checker_floor)
     cast = _make_caster(mj_model, camera, size * supersample, checker_floor)
 

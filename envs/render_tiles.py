@@ -10,8 +10,9 @@ registers, shades it, and writes the tile's box-filtered pixels. The cone test i
 so culling changes no pixel; in the D'Claw scenes a tile meets a few of the moving geoms.
 
 The tile layout needs ``supersample`` to divide ``TILE_SIDE_RAYS`` and the tile's pixels to
-divide the image (``supports``); ``envs.render.make_renderer`` falls back to the XLA caster
-otherwise. Off a GPU the kernel runs in Pallas' interpreter: correct, slow, for tests.
+divide the image (``supports``). Off a GPU the kernel runs in Pallas' interpreter: correct, slow,
+for tests. ``envs.render.make_renderer(..., impl="tiles")`` builds it; it is not the default on a
+GPU yet, because no GPU run has measured it (nor compiled it through Triton) so far.
 """
 
 from __future__ import annotations

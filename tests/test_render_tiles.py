@@ -64,11 +64,10 @@ def test_tiles_and_back_is_the_identity():
     np.testing.assert_array_equal(first, rows_first.reshape(size, supersample, size, supersample)[:, 0, :, 0])
 
 
-def test_layouts_the_tiles_cannot_take_are_refused_and_auto_falls_back(dclaw_like):
+def test_layouts_the_tiles_cannot_take_and_unknown_impls_are_refused(dclaw_like):
     mj_model, camera, _ = dclaw_like
     assert not render_tiles.supports(16, 3) and not render_tiles.supports(18, 4)
     with pytest.raises(ValueError, match="supersample"):
         render.make_renderer(mj_model, camera, 16, 3, impl="tiles")
     with pytest.raises(ValueError, match="impl"):
         render.make_renderer(mj_model, camera, 16, 2, impl="opengl")
-    assert render.make_renderer(mj_model, camera, 16, 3)  # auto: the XLA caster
