@@ -120,7 +120,10 @@ def test_overrides_reach_the_run_config():
     config = train.config_from_args(train.parse_args(argv))
     assert (config.iteration.replay_capacity, config.checkpoint_every, config.env_steps) == (1000, 7, 300)
     assert config.iteration.learner.conv_dtype == "bfloat16"
-    for flag in ("--replay-capacity", "--checkpoint-every", "--env-steps"):
+    assert config.eval_every == 15  # 20 evaluations of the overridden length
+    config = train.config_from_args(train.parse_args([*argv, "--eval-every", "100"]))
+    assert (config.env_steps, config.eval_every) == (300, 100)
+    for flag in ("--replay-capacity", "--checkpoint-every", "--env-steps", "--eval-every"):
         bad = train.parse_args(["--task", "valve", "--method", "r3l", "--out", "x", flag, "0"])
         with pytest.raises(ValueError, match=f"{flag[2:].replace('-', '_')} must be >= 1"):
             train.config_from_args(bad)
