@@ -3,7 +3,7 @@ XLA caster of ``envs.render``, scheduled for a GPU.
 
 The XLA caster tests every ray against every moving geom and reduces over geoms, so its work
 grows with rays x geoms. Here one kernel instance takes one tile of a frame: the sub-pixel rays
-of a square block of pixels (``TILE_RAYS`` rays), a narrow cone from the camera. Before the
+of a square block of pixels (``TILE_SIDE_RAYS`` squared), a narrow cone from the camera. Before the
 kernel, each moving geom's bounding sphere is tested against each tile's cone; the kernel skips
 the geoms outside it (a branch taken by the whole instance), keeps the nearest hit of the rest in
 registers, shades it, and writes the tile's box-filtered pixels. The cone test is conservative,
@@ -29,7 +29,6 @@ from jax.experimental import pallas as pl
 from envs import render as r
 
 TILE_SIDE_RAYS = 16
-TILE_RAYS = TILE_SIDE_RAYS**2
 CULL_MARGIN_RAD = 1e-3  # far above the float32 rounding of the cone test, far below a tile's spread
 _PER_GEOM = 18  # camera minus centre (3), rotation rows (9), camera and light in the geom frame (3 + 3)
 
@@ -141,8 +140,8 @@ class TiledScene:
         static = [self._tile(rays.static_distance), *self._tile(rays.static_rgb.T)]
         self.constants = [jnp.asarray(a) for a in (*directions, *static)]
         self.background = [jnp.asarray(c.mean(axis=1)) for c in static[1:]]
-        if self.moving:
-            self.bound = mj_model.geom_rbound[np.concatenate([g.ids for g in self.moving])].astype(np.float32)
+        moving_ids = np.array([i for g in self.moving for i in g.ids], dtype=int)
+        self.bound = mj_model.geom_rbound[moving_ids].astype(np.float32)
         self.unbounded = np.array([g.geom_type == r.PLANE for g in self.geoms])  # a plane's rbound is 0
         self.parameters_width = _next_power_of_two(len(self.geoms) * _PER_GEOM)
         self.geoms_width = _next_power_of_two(len(self.geoms))

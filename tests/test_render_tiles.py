@@ -2,6 +2,7 @@
 geoms no ray of the tile hits."""
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
@@ -37,6 +38,19 @@ def test_tiles_render_every_tasks_images(task):
         _images(env.mj_model, env.task.camera, poses, 16, 2, "tiles"),
         _images(env.mj_model, env.task.camera, poses, 16, 2, "xla"),
     )
+
+
+def test_a_scene_that_never_moves_is_its_pre_cast_image():
+    mj_model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="sphere" size="0.2" rgba="1 0 0 1"/></worldbody></mujoco>'
+    )
+    camera = render.Camera(lookat=(0.0, 0.0, 0.0), distance=1.0, azimuth=90.0, elevation=-20.0)
+    poses = random_poses(mj_model, 1)
+    tiles = _images(mj_model, camera, poses, 16, 4, "tiles")
+    np.testing.assert_array_equal(tiles, _images(mj_model, camera, poses, 16, 4, "xla"))
+    centre, corner = tiles[0, 8, 8].astype(int), tiles[0, 0, 0].astype(int)
+    assert centre[0] > centre[1] + 50 and centre[0] > centre[2] + 50  # the red ball
+    assert (corner != centre).any()
 
 
 def test_the_cull_skips_most_geoms_and_no_geom_a_tile_hits():
