@@ -198,10 +198,13 @@ def run(
     for size in sizes:
         for supersample in supersamples:
             setting = {"size": size, "supersample": supersample, "rays_per_pixel": supersample**2}
-            methods = {"jax_raycast": make_renderer(mj_model, camera, size, supersample, impl="xla")}
+            methods = {
+                "jax_raycast": make_renderer(mj_model, camera, size, supersample, impl="xla"),
+                "mjx_ray": make_mjx_ray_renderer(mj_model, camera, size, supersample),
+            }
+            # Timed last: the written rows keep both baselines if the kernel fails to compile.
             if not on_cpu and render_tiles.supports(size, supersample):
                 methods["jax_tiles"] = make_renderer(mj_model, camera, size, supersample, impl="tiles")
-            methods["mjx_ray"] = make_mjx_ray_renderer(mj_model, camera, size, supersample)
             for method, render in methods.items():
                 for batch in batches:
                     record(

@@ -179,10 +179,13 @@ def rnd_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
 def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int) -> dict:
     _, random_states = source
     keys = jax.random.split(key, 4)
+    start = time.perf_counter()
     train_images, train_labels = split_images(random_states(task, keys[0], n))
     test_images, test_labels = split_images(random_states(task, keys[1], n // 4))
+    image_seconds = time.perf_counter() - start
     networks = vae.make_networks(config)
     state, history = vae.pretrain(networks, config, vae.init(networks, keys[2]), train_images, keys[3], steps)
+    train_seconds = time.perf_counter() - start - image_seconds
     encode = jax.jit(lambda p, x: vae.encode(networks, p, x))
 
     def latents(images):
@@ -205,6 +208,8 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
         "probe_targets": [f"{'cos/sin ' if t == 'angle' else ''}{t}" for t in names],
         "held_out_r2": [float(x) for x in r2],
         "passed": bool(np.all(r2 >= 0.8)),
+        "image_seconds": image_seconds,
+        "train_seconds_with_compile": train_seconds,
     }
 
 
