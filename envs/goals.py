@@ -150,14 +150,22 @@ def goal_states(env: Env, key: jax.Array, n: int, goal: np.ndarray | None = None
         rollouts *= 2
 
 
-def random_states(env: Env, key: jax.Array, n: int) -> State:
+def random_states(env: Env, key: jax.Array, n: int, per_rollout: int = 1) -> State:
     """`n` random states: the object drawn from the task's start distribution, the fingers moved
-    by random held commands for a random number of decisions."""
+    by random held commands, and the states after `per_rollout` distinct decisions of each rollout
+    kept, chosen at random. Every choice of `per_rollout` gives each state the same distribution;
+    more per rollout costs fewer physics steps per state but keeps fewer independent starts.
+    `DECISIONS` keeps every state of each rollout, as the authors kept every step of their
+    25-step random trajectories for the VAE (facts section 4.5)."""
+    if not 1 <= per_rollout <= DECISIONS:
+        raise ValueError(f"per_rollout must be in [1, {DECISIONS}], got {per_rollout}")
+    rollouts = -(-n // per_rollout)
     key_starts, key_rollouts, key_pick = jax.random.split(key, 3)
-    starts = jax.vmap(env.task.sample_start)(jax.random.split(key_starts, n))
+    starts = jax.vmap(env.task.sample_start)(jax.random.split(key_starts, rollouts))
     states = _random_claw_rollouts(env, key_rollouts, starts)
-    decision = np.asarray(jax.random.randint(key_pick, (n,), 0, DECISIONS))
-    return _flatten(states, np.arange(n) * DECISIONS + decision)
+    pick = jax.vmap(lambda k: jax.random.permutation(k, DECISIONS)[:per_rollout])(jax.random.split(key_pick, rollouts))
+    chosen = np.arange(rollouts)[:, None] * DECISIONS + np.asarray(pick)
+    return _flatten(states, chosen.reshape(-1)[:n])
 
 
 def observation_batch(states: State, pixel_env: Env) -> dict[str, np.ndarray]:
@@ -182,11 +190,14 @@ def make_goal_examples(
     return observation_batch(goal_states(env, key, n, goal), pixel_env)
 
 
-def make_random_state_images(task: str, key: jax.Array, n: int, **env_overrides) -> dict[str, np.ndarray]:
-    """`n` observations of random states (see `random_states`), for VAE pretraining; the last
-    entries of `state_obs` (the object's features) label them for probes."""
+def make_random_state_images(
+    task: str, key: jax.Array, n: int, per_rollout: int = DECISIONS, **env_overrides
+) -> dict[str, np.ndarray]:
+    """`n` observations of random states (see `random_states`; by default every state of each
+    rollout, as the authors made theirs), for VAE pretraining; the last entries of `state_obs`
+    (the object's features) label them for probes."""
     env, pixel_env = _envs(task, env_overrides)
-    return observation_batch(random_states(env, key, n), pixel_env)
+    return observation_batch(random_states(env, key, n, per_rollout), pixel_env)
 
 
 def save_examples(path: str | Path, examples: dict[str, np.ndarray]) -> Path:

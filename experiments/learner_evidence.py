@@ -56,7 +56,7 @@ def synthetic_source(size: int):
             free=task == "free_object",
         )
 
-    def random_states(task, key, n):
+    def random_states(task, key, n, independent=False):  # every stand-in image is independent
         return clock_hand_images(key, n, size, free=task == "free_object")
 
     return goals, random_states
@@ -77,8 +77,8 @@ def task_source():
     def goal_examples(task, key, n):
         return goals.make_goal_examples(task, key, n)["pixels"]
 
-    def random_states(task, key, n):
-        batch = goals.make_random_state_images(task, key, n)
+    def random_states(task, key, n, independent=False):
+        batch = goals.make_random_state_images(task, key, n, per_rollout=1 if independent else goals.DECISIONS)
         return batch["pixels"], pose_labels(task, batch["state_obs"])
 
     return goal_examples, random_states
@@ -180,8 +180,9 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     _, random_states = source
     keys = jax.random.split(key, 4)
     start = time.perf_counter()
+    # Trained on images made as a run makes them; probed on states of independent rollouts.
     train_images, train_labels = split_images(random_states(task, keys[0], n))
-    test_images, test_labels = split_images(random_states(task, keys[1], n // 4))
+    test_images, test_labels = split_images(random_states(task, keys[1], n // 4, independent=True))
     image_seconds = time.perf_counter() - start
     networks = vae.make_networks(config)
     state, history = vae.pretrain(networks, config, vae.init(networks, keys[2]), train_images, keys[3], steps)

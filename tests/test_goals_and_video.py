@@ -91,10 +91,28 @@ def test_random_state_images_cover_the_start_distribution():
 
     from envs import goals
 
-    batch = goals.make_random_state_images("valve", jax.random.key(0), n=16, physics="c", image_size=16, supersample=1)
+    batch = goals.make_random_state_images(
+        "valve", jax.random.key(0), n=16, per_rollout=1, physics="c", image_size=16, supersample=1
+    )
     assert batch["pixels"].shape == (16, 16, 16, 3)
     angle = np.arctan2(batch["state_obs"][:, -1], batch["state_obs"][:, -2])
     assert np.ptp(angle) > 2.0
+
+
+def test_random_states_keep_distinct_decisions_of_each_rollout():
+    import jax
+
+    import envs
+    from envs import dclaw, goals
+
+    env = envs.load("valve", physics="c", image_size=None)
+    n = goals.DECISIONS + 3
+    states = goals.random_states(env, jax.random.key(0), n, per_rollout=goals.DECISIONS)
+    claw = np.asarray(states.physics.qpos)[:, : dclaw.NUM_JOINTS]
+    assert claw.shape[0] == n
+    assert len(np.unique(claw.round(6), axis=0)) == n  # the fingers move between decisions
+    with pytest.raises(ValueError, match="per_rollout must be in"):
+        goals.random_states(env, jax.random.key(0), n, per_rollout=goals.DECISIONS + 1)
 
 
 def test_corrupt_example_file_is_refused(tmp_path):
