@@ -94,6 +94,10 @@ def probe_targets(labels: dict, names: tuple[str, ...]) -> np.ndarray:
     return np.stack(columns, axis=1)
 
 
+def threefold(angle) -> np.ndarray:
+    return np.stack([np.cos(3 * np.asarray(angle)), np.sin(3 * np.asarray(angle))], axis=1)
+
+
 def minibatches(key: jax.Array, n: int, batch: int, steps: int):
     for k in jax.random.split(key, steps):
         yield jax.random.randint(k, (batch,), 0, n)
@@ -195,11 +199,14 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
         )
 
     names = PROBE_TASKS[task]
+    train_latents, test_latents = latents(train_images), latents(test_images)
     r2 = vae.linear_probe_r2(
-        latents(train_images),
-        probe_targets(train_labels, names),
-        latents(test_images),
-        probe_targets(test_labels, names),
+        train_latents, probe_targets(train_labels, names), test_latents, probe_targets(test_labels, names)
+    )
+    # The three prongs look alike but for their colours: (cos, sin) of 3 x angle is the part of the
+    # angle that the shape alone shows. A diagnostic, not part of the pass test.
+    shape_r2 = vae.linear_probe_r2(
+        train_latents, threefold(train_labels["angle"]), test_latents, threefold(test_labels["angle"])
     )
     loss = history["vae/loss"]
     return {
@@ -209,6 +216,7 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
         "probe_targets": [f"{'cos/sin ' if t == 'angle' else ''}{t}" for t in names],
         "held_out_r2": [float(x) for x in r2],
         "passed": bool(np.all(r2 >= 0.8)),
+        "held_out_r2_cos_sin_3_angle": [float(x) for x in shape_r2],
         "image_seconds": image_seconds,
         "train_seconds_with_compile": train_seconds,
     }
