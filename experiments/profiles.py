@@ -35,6 +35,11 @@ EVALUATIONS_PER_RUN = 20
 CPU_IMAGE_SIZE = 16  # the valve's angle, each bead and the object's pose stay legible (envs.show)
 
 
+# How long a run lasts and how often it evaluates and saves: none of them changes a training
+# number, so a resumed run may change them (a larger env_steps extends a finished run).
+SCHEDULE_FIELDS = ("env_steps", "eval_every", "checkpoint_every")
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     iteration: IterationConfig
@@ -80,15 +85,9 @@ def make_run_config(profile: str, task: str, method: str, **iteration_overrides)
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
     if profile == "smoke":
+        defaults = {"turn_length": 5, "image_size": 16, "replay_capacity": 200, "vice_steps": 2}
         iteration = IterationConfig(
-            task=task,
-            method=method,
-            learner=tiny(default_learner(task)),
-            turn_length=5,
-            image_size=16,
-            replay_capacity=200,
-            vice_steps=2,
-            **iteration_overrides,
+            task=task, method=method, learner=tiny(default_learner(task)), **(defaults | iteration_overrides)
         )
         return RunConfig(
             iteration, env_steps=20, eval_every=10, checkpoint_every=1, goal_examples=8, vae_images=16, vae_steps=3

@@ -30,7 +30,14 @@ import numpy as np
 import envs
 from envs import goals as goal_data
 from envs.video import write_video
-from experiments.profiles import EVALUATIONS_PER_RUN, PROFILES, RunConfig, evaluation_interval, make_run_config
+from experiments.profiles import (
+    EVALUATIONS_PER_RUN,
+    PROFILES,
+    SCHEDULE_FIELDS,
+    RunConfig,
+    evaluation_interval,
+    make_run_config,
+)
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.config import CONV_DTYPES
@@ -56,13 +63,17 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool) -> None:
             raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
         if not stored_path.exists():
             raise RunError(f"{run_dir} is not empty and has no {CONFIG_FILE}: not a run directory")
-        differences = checkpoint.config_differences(json.loads(stored_path.read_text()), wanted)
+        stored = json.loads(stored_path.read_text())
+        differences = checkpoint.config_differences(stored, wanted, ignore=SCHEDULE_FIELDS)
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
+        done = checkpoint.latest_step(run_dir) or 0
+        if done > wanted["env_steps"]:
+            raise RunError(f"{run_dir} has run {done} env steps already, more than --env-steps {wanted['env_steps']}")
     sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
-    if not holds_a_run and sharding.is_writer():
+    if sharding.is_writer():
         run_dir.mkdir(parents=True, exist_ok=True)
-        stored_path.write_text(json.dumps(wanted, indent=2))
+        stored_path.write_text(json.dumps(wanted, indent=2))  # a resumed run's schedule replaces the old one
 
 
 def cached(path: Path, make) -> dict[str, np.ndarray]:
@@ -202,7 +213,7 @@ def train(
             jax.eval_shape(lambda keys: iteration.init(keys, stacked(fresh_vae())), seed_keys), mesh
         )
         try:
-            states, start = checkpoint.restore(run_dir, like, wanted)
+            states, start = checkpoint.restore(run_dir, like, wanted, ignore=SCHEDULE_FIELDS)
         except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
             raise RunError(str(error)) from error
 
@@ -244,6 +255,8 @@ def train(
                 checkpoint.save(run_dir, env_steps, states, wanted)
             bar.update(per_cycle, eval=f"{np.mean(last_eval['eval/measure']):.3f}" if last_eval else "-")
 
+    if last_eval is None:  # resumed at its last step: nothing left to train
+        last_eval = evaluation(start)
     final_env_steps = counters.to_int(sharding.first_local_seed(states.train.env_steps))
     summary = {
         "task": config.iteration.task,

@@ -85,8 +85,10 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, capsys):
 
     # The same directory with another config is refused, naming the key, and nothing is touched.
     before = final_state(broken)
-    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "50", "--resume"]) == 1
-    assert "env_steps: checkpoint 40, this run 50" in capsys.readouterr().err
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--replay-capacity", "999", "--resume"]) == 1
+    assert "iteration.replay_capacity: checkpoint" in capsys.readouterr().err
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "20", "--resume"]) == 1
+    assert "has run 40 env steps already, more than --env-steps 20" in capsys.readouterr().err
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40"]) == 1
     assert "pass --resume" in capsys.readouterr().err
     assert final_state(broken) == before
@@ -96,6 +98,18 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, capsys):
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
+
+
+def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(tmp_path):
+    whole, extended = tmp_path / "whole", tmp_path / "extended"
+    assert train.main([*ARGS, "--out", str(whole), "--env-steps", "40"]) == 0
+    assert train.main([*ARGS, "--out", str(extended), "--env-steps", "20"]) == 0
+    assert train.main([*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]) == 0
+    for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert json.loads((extended / train.SUMMARY_FILE).read_text())["env_steps"] == 40
+    # Resumed at its last step, a run only evaluates and writes its summary again.
+    assert train.main([*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]) == 0
 
 
 @pytest.mark.parametrize(
