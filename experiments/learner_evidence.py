@@ -94,10 +94,6 @@ def probe_targets(labels: dict, names: tuple[str, ...]) -> np.ndarray:
     return np.stack(columns, axis=1)
 
 
-def threefold(angle) -> np.ndarray:
-    return np.stack([np.cos(3 * np.asarray(angle)), np.sin(3 * np.asarray(angle))], axis=1)
-
-
 def minibatches(key: jax.Array, n: int, batch: int, steps: int):
     for k in jax.random.split(key, steps):
         yield jax.random.randint(k, (batch,), 0, n)
@@ -205,9 +201,10 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     )
     # The three prongs look alike but for their colours: (cos, sin) of 3 x angle is the part of the
     # angle that the shape alone shows. A diagnostic, not part of the pass test.
-    shape_r2 = vae.linear_probe_r2(
-        train_latents, threefold(train_labels["angle"]), test_latents, threefold(test_labels["angle"])
-    )
+    def threefold(labels):
+        return probe_targets({"angle": 3 * np.asarray(labels["angle"])}, ("angle",))
+
+    shape_r2 = vae.linear_probe_r2(train_latents, threefold(train_labels), test_latents, threefold(test_labels))
     loss = history["vae/loss"]
     return {
         "steps": steps,
