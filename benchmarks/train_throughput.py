@@ -100,7 +100,8 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
         iteration.replay,
         ts.RewardWeights(role.extrinsic_weight, role.rnd_weight),
     )
-    policy_step = jax.jit(jax.vmap(lambda p, k: update(p, k)[0]))
+    # The replay is read, not written: leaving it out of the outputs keeps a copy of it out of the time.
+    policy_step = jax.jit(jax.vmap(lambda p, k: update(p, k)[0].replace(replay=None)))
     keys = jax.random.split(jax.random.key(2), seeds)
     return {
         "physics_s": _seconds_per_call(lambda: jax.block_until_ready(physics_only(bare, actions)), calls),
