@@ -199,6 +199,7 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     r2 = vae.linear_probe_r2(
         train_latents, probe_targets(train_labels, names), test_latents, probe_targets(test_labels, names)
     )
+
     # The three prongs look alike but for their colours: (cos, sin) of 3 x angle is the part of the
     # angle that the shape alone shows. A diagnostic, not part of the pass test.
     def threefold(labels):

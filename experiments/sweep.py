@@ -4,9 +4,13 @@
     python -m experiments.sweep --seeds 10 --figures 4          # the eight Fig. 4 cells on the free object
     python -m experiments.sweep --tasks valve --profile cpu --out runs/valve_cpu
     python -m experiments.sweep ... --resume                    # skip finished runs, resume interrupted ones
+    python -m experiments.sweep ... --resume --env-steps 400000 # and extend finished runs to 400 K steps
 
 Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); `<out>/sweep.json` records the
-sweep's arguments, so a directory holding another sweep is refused. The figures are written at the end.
+sweep's arguments, so a directory holding another sweep is refused. `--env-steps` (default: each
+task's budget in the profile) is a run's length, not its identity: a resumed sweep may raise it, and
+every run that has finished fewer steps goes on from its last checkpoint (on an accelerator lent for
+minutes at a time, a sweep can grow in chunks). The figures are written at the end.
 Every run spreads its seeds over all visible devices (and hosts); process 0 writes the files.
 """
 
@@ -61,6 +65,15 @@ def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
         path.write_text(json.dumps(record, indent=2))
 
 
+def finished_summary(run_dir: Path, env_steps: int) -> dict | None:
+    """The run's summary if it has finished at least `env_steps` env steps per seed, else None."""
+    path = run_dir / train.SUMMARY_FILE
+    if not path.exists():
+        return None
+    summary = json.loads(path.read_text())
+    return summary if summary["env_steps"] >= env_steps else None
+
+
 def run_sweep(args: argparse.Namespace) -> list[dict]:
     out = Path(args.out)
     profile = train.resolve_profile(args.profile)
@@ -70,11 +83,6 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
     summaries, start = [], time.perf_counter()
     for index, (task, method) in enumerate(runs):
         run_dir = out / task / method
-        if (run_dir / train.SUMMARY_FILE).exists():
-            print(f"[{index + 1}/{len(runs)}] {task} {method}: done already", flush=True)
-            summaries.append(json.loads((run_dir / train.SUMMARY_FILE).read_text()))
-            continue
-        print(f"[{index + 1}/{len(runs)}] {task} {method} ({profile}, {args.seeds} seeds)", flush=True)
         run_args = train.parse_args(
             [
                 "--task",
@@ -91,8 +99,15 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
                 str(args.seed),
             ]
             + (["--no-progress"] if args.no_progress else [])
+            + ([] if args.env_steps is None else ["--env-steps", str(args.env_steps)])
         )
         config = train.config_from_args(run_args)
+        finished = finished_summary(run_dir, config.env_steps)
+        if finished is not None:
+            print(f"[{index + 1}/{len(runs)}] {task} {method}: done already", flush=True)
+            summaries.append(finished)
+            continue
+        print(f"[{index + 1}/{len(runs)}] {task} {method} ({profile}, {args.seeds} seeds)", flush=True)
         resume = run_dir.exists() and any(run_dir.iterdir())
         summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos))
         elapsed = time.perf_counter() - start
@@ -116,9 +131,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
     parser.add_argument("--out", default="runs/sweep")
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--env-steps", type=int, help="env steps per seed of every run (default: the profile's)")
     train.add_common_arguments(parser)
     args = parser.parse_args(argv)
     train.check_common_arguments(parser, args)
+    if args.env_steps is not None and args.env_steps < 1:
+        parser.error(f"--env-steps must be >= 1, got {args.env_steps}")
     return args
 
 

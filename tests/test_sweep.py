@@ -1,5 +1,8 @@
 """`python -m experiments.sweep` in the smoke profile: every output file, --resume redoes nothing
-finished, and a directory holding another sweep is refused untouched."""
+finished, a larger --env-steps extends finished runs, and a directory holding another sweep is
+refused untouched."""
+
+import json
 
 from experiments import sweep
 
@@ -48,3 +51,9 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
     assert sweep.main(args(out, "--resume", seeds=3)) == 1
     assert "holds another sweep (differs in seeds)" in capsys.readouterr().err
     assert stamps == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+
+    assert sweep.main(args(out, "--resume", "--env-steps", "40")) == 0
+    assert "done already" not in capsys.readouterr().out
+    for method in METHODS:
+        summary = json.loads((out / "valve" / method / "summary.json").read_text())
+        assert summary["env_steps"] == 40, method
