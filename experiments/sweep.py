@@ -70,8 +70,14 @@ def finished_summary(run_dir: Path, env_steps: int) -> dict | None:
     path = run_dir / train.SUMMARY_FILE
     if not path.exists():
         return None
-    summary = json.loads(path.read_text())
-    return summary if summary["env_steps"] >= env_steps else None
+    try:
+        summary = json.loads(path.read_text())
+        done = summary["env_steps"]
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise train.RunError(
+            f"{path} is unreadable ({error!r}); delete it and pass --resume to evaluate the run's last checkpoint again"
+        ) from error
+    return summary if done >= env_steps else None
 
 
 def run_sweep(args: argparse.Namespace) -> list[dict]:

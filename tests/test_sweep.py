@@ -57,3 +57,8 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
     for method in METHODS:
         summary = json.loads((out / "valve" / method / "summary.json").read_text())
         assert summary["env_steps"] == 40, method
+
+    summary_path = out / "valve" / METHODS[0] / "summary.json"
+    summary_path.write_text(summary_path.read_text()[:20])
+    assert sweep.main(args(out, "--resume", "--env-steps", "40")) == 1
+    assert f"{summary_path} is unreadable" in capsys.readouterr().err
