@@ -83,7 +83,7 @@ def time_iteration(config: it.IterationConfig, seeds: int, program: str, cycles:
 
 
 def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
-    """Seconds of one batched env step's parts: physics, render, one task-policy update."""
+    """Seconds of one batched env step's parts: physics, render, one task-policy update; and the renderer."""
     iteration, state, _ = _start(config, seeds, "cycle")
     batch = seeds * config.num_envs
     env = iteration.env
@@ -104,6 +104,7 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
     policy_step = jax.jit(jax.vmap(lambda p, k: update(p, k)[0].replace(replay=None)))
     keys = jax.random.split(jax.random.key(2), seeds)
     return {
+        "renderer": env.renderer,
         "physics_s": _seconds_per_call(lambda: jax.block_until_ready(physics_only(bare, actions)), calls),
         "render_s": _seconds_per_call(lambda: jax.block_until_ready(render(flat.physics.qpos)), calls),
         "update_s": _seconds_per_call(lambda: jax.block_until_ready(policy_step(state.train.forward, keys)), calls),
@@ -155,7 +156,7 @@ def main() -> None:
             report["rows"].append({"seeds": seeds, "conv_dtype": dtype, "parts": parts})
             print(
                 f"{seeds:>5} {dtype:>8} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, render "
-                f"{1e3 * parts['render_s']:.2f} ms, task-policy update {1e3 * parts['update_s']:.2f} ms",
+                f"({parts['renderer']}) {1e3 * parts['render_s']:.2f} ms, task-policy update {1e3 * parts['update_s']:.2f} ms",
                 flush=True,
             )
             if args.out:

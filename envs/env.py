@@ -16,7 +16,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import dclaw, physics
-from envs.render import make_renderer
+from envs.render import choose_renderer, make_renderer
 from envs.scene import FAST, PhysicsOptions, build_model
 from envs.task import Task
 
@@ -49,6 +49,7 @@ class EnvConfig:
     num_threads: host threads of the C engine (default: all cores).
     image_size: side of the square `pixels` observation (16, 32 or 64), or None for no pixels.
     supersample: rays per pixel side, box-filtered (4: 128x128 rays for 32x32, as the authors did).
+    renderer: "xla", "tiles" or "auto" (the tiles on a GPU where they fit, see `envs.render.choose_renderer`).
     """
 
     physics: str = "auto"
@@ -57,9 +58,11 @@ class EnvConfig:
     num_threads: int | None = None
     image_size: int | None = 32
     supersample: int = 4
+    renderer: str = "auto"
 
     def __post_init__(self):
         physics.choose_engine(self.physics, self.num_envs, "cpu")  # validates the name
+        choose_renderer(self.renderer, 32, 4, "cpu")  # validates the name
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
         if not isinstance(self.options, PhysicsOptions):
@@ -81,9 +84,11 @@ class Env:
         )
         self.eval_starts = task.eval_starts
         self._kinematics_model = mjx.put_model(self.mj_model)
-        self._render = None
+        self._render, self.renderer = None, None
         if config.image_size is not None:
-            self._render = make_renderer(self.mj_model, task.camera, config.image_size, config.supersample)
+            self.renderer = choose_renderer(config.renderer, config.image_size, config.supersample)
+            self._render = make_renderer(self.mj_model, task.camera, config.image_size, config.supersample,
+                                         impl=self.renderer)
 
     @property
     def name(self) -> str:

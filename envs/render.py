@@ -401,11 +401,25 @@ def _quantize(rgb: jax.Array) -> jax.Array:
     return jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
 
 
-RENDER_IMPLS = ("xla", "tiles")
+RENDER_IMPLS = ("auto", "xla", "tiles")
+
+
+def choose_renderer(impl: str, size: int, supersample: int, platform: str | None = None) -> str:
+    """'auto' is 'tiles' on a GPU where its tile layout fits the image, else 'xla'. On an H100 at
+    32x32, 4x4 rays per pixel and 4096 frames a call, the tiles gave 2.0 M frames/s against the
+    XLA caster's 0.32 M, pixel for pixel the same images (`benchmarks/results/render_throughput_tiles_h100.json`)."""
+    if impl not in RENDER_IMPLS:
+        raise ValueError(f"unknown renderer impl {impl!r}; valid: {', '.join(RENDER_IMPLS)}")
+    if impl != "auto":
+        return impl
+    from envs import render_tiles  # it builds on this module
+
+    on_gpu = (platform or jax.default_backend()) == "gpu"
+    return "tiles" if on_gpu and render_tiles.supports(size, supersample) else "xla"
 
 
 def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
-                  checker_floor: bool = True, impl: str = "xla") -> Callable[[jax.Array, jax.Array], jax.Array]:
+                  checker_floor: bool = True, impl: str = "auto") -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Builds ``render(geom_xpos f32[ngeom, 3], geom_xmat f32[ngeom, 3, 3] or [ngeom, 9]) ->
     uint8[size, size, 3]``, a pure function (jit, vmap and scan it freely).
 
@@ -413,12 +427,10 @@ def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supe
     default renders 128x128 rays for a 32x32 image. ``impl``: 'xla', the caster of this module,
     on every backend; 'tiles', the same rays and shading as one GPU kernel over tiles of rays that
     skips the geoms outside each tile (``envs.render_tiles``; off a GPU it is interpreted, for
-    tests). 'tiles' is not the default on a GPU until a GPU run has measured it against 'xla'."""
+    tests); 'auto' (``choose_renderer``), the tiles on a GPU where they fit and the caster elsewhere."""
     if size < 1 or supersample < 1:
         raise ValueError(f"size and supersample must be positive, got {size} and {supersample}")
-    if impl not in RENDER_IMPLS:
-        raise ValueError(f"unknown renderer impl {impl!r}; valid: {', '.join(RENDER_IMPLS)}")
-    if impl == "tiles":
+    if choose_renderer(impl, size, supersample) == "tiles":
         from envs import render_tiles  # it builds on this module
 
         return render_tiles.make_tiled_renderer(mj_model, camera, size, supersample, checker_floor)

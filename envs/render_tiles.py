@@ -11,8 +11,8 @@ so culling changes no pixel; in the D'Claw scenes a tile meets a few of the movi
 
 The tile layout needs ``supersample`` to divide ``TILE_SIDE_RAYS`` and the tile's pixels to
 divide the image (``supports``). Off a GPU the kernel runs in Pallas' interpreter: correct, slow,
-for tests. ``envs.render.make_renderer(..., impl="tiles")`` builds it; it is not the default on a
-GPU yet, because no GPU run has measured it (nor compiled it through Triton) so far.
+for tests. ``envs.render.make_renderer(..., impl="tiles")`` builds it, and ``impl="auto"`` (the
+default) picks it on a GPU wherever ``supports`` holds.
 """
 
 from __future__ import annotations

@@ -85,3 +85,12 @@ def test_layouts_the_tiles_cannot_take_and_unknown_impls_are_refused(dclaw_like)
         render.make_renderer(mj_model, camera, 16, 3, impl="tiles")
     with pytest.raises(ValueError, match="impl"):
         render.make_renderer(mj_model, camera, 16, 2, impl="opengl")
+
+
+def test_auto_picks_the_tiles_on_a_gpu_where_they_fit_and_the_caster_elsewhere():
+    assert render.choose_renderer("auto", 32, 4, "gpu") == "tiles"
+    assert render.choose_renderer("auto", 16, 3, "gpu") == "xla"
+    assert render.choose_renderer("auto", 32, 4, "cpu") == "xla"
+    assert render.choose_renderer("xla", 32, 4, "gpu") == "xla"
+    with pytest.raises(ValueError, match="renderer"):
+        envs.EnvConfig(renderer="opengl")
