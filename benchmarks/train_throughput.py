@@ -155,8 +155,9 @@ def main() -> None:
             parts = time_parts(dtype_config, seeds, calls=5)
             report["rows"].append({"seeds": seeds, "conv_dtype": dtype, "parts": parts})
             print(
-                f"{seeds:>5} {dtype:>8} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, render "
-                f"({parts['renderer']}) {1e3 * parts['render_s']:.2f} ms, task-policy update {1e3 * parts['update_s']:.2f} ms",
+                f"{seeds:>5} {dtype:>8} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, "
+                f"render ({parts['renderer']}) {1e3 * parts['render_s']:.2f} ms, "
+                f"task-policy update {1e3 * parts['update_s']:.2f} ms",
                 flush=True,
             )
             if args.out:

@@ -6,6 +6,7 @@ balls, a free three-prong object, arena walls, a rotated box and ellipsoid, an i
 collision box and a floor plane) used by the tests and the throughput benchmark.
 
     python -m envs.render_check --states 100 --size 32 [--scene MODULE:FUNCTION]
+    python -m envs.render_check --scene valve --tiles 4   # the tile kernel against the XLA caster
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import jax
 import mujoco
 import numpy as np
 
-from envs.render import Camera, camera_rays, make_depth_and_ids
+from envs.render import Camera, camera_rays, make_depth_and_ids, make_renderer
 
 DCLAW_LIKE_CAMERA = Camera(lookat=(0.04, 0.008, 0.026), distance=0.38, azimuth=180.0, elevation=-36.0)
 
@@ -130,6 +131,47 @@ def _mj_multiray(mj_model, mj_data, origin, directions):
     return geom_id, distance, np.abs(np.sum(normal.reshape(-1, 3) * directions, axis=-1))
 
 
+def _random_geom_poses(mj_model, sample_qpos, n_states, seed, visit=lambda mj_data: None):
+    """float32 (geom_xpos [n, ngeom, 3], geom_xmat [n, ngeom, 9]) of ``n_states`` sampled states,
+    by MuJoCo C's kinematics; ``visit`` sees each state's MjData."""
+    mj_data = mujoco.MjData(mj_model)
+    rng = np.random.default_rng(seed)
+    poses = []
+    for _ in range(n_states):
+        mj_data.qpos[:] = sample_qpos(rng)
+        mujoco.mj_kinematics(mj_model, mj_data)
+        poses.append((mj_data.geom_xpos.astype(np.float32), mj_data.geom_xmat.astype(np.float32)))
+        visit(mj_data)
+    return tuple(np.stack(x) for x in zip(*poses, strict=True))
+
+
+def tiles_agreement(mj_model: mujoco.MjModel, camera: Camera,
+                    sample_qpos: Callable[[np.random.Generator], np.ndarray], n_states: int = 100,
+                    size: int = 32, supersample: int = 4, seed: int = 0) -> dict:
+    """Renders ``n_states`` random states with the tile kernel and with the XLA caster (on the
+    default device: the kernel compiled where there is a GPU, interpreted elsewhere) and compares
+    the images: the largest difference of a channel, the share of pixels that differ at all, and
+    how many moving geoms a tile tested after the cone cull."""
+    from envs import render_tiles
+
+    geom_xpos, geom_xmat = _random_geom_poses(mj_model, sample_qpos, n_states, seed)
+    xla = jax.jit(jax.vmap(make_renderer(mj_model, camera, size, supersample, impl="xla")))(geom_xpos, geom_xmat)
+    scene = render_tiles.TiledScene(mj_model, camera, size, supersample, checker_floor=True)
+    tiles = jax.jit(jax.vmap(scene.render))(geom_xpos, geom_xmat)
+    tested = np.asarray(jax.jit(jax.vmap(scene.frame_inputs))(geom_xpos, geom_xmat)[1])
+    difference = np.abs(np.asarray(xla, np.int32) - np.asarray(tiles, np.int32))
+    return {
+        "states": n_states,
+        "size": size,
+        "supersample": supersample,
+        "device": str(jax.devices()[0].device_kind),
+        "max_channel_difference": int(difference.max()),
+        "share_of_pixels_differing": float((difference.max(axis=-1) > 0).mean()),
+        "moving_geoms": len(scene.geoms),
+        "geoms_tested_per_tile": float(tested.sum(-1).mean()),
+    }
+
+
 def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
                      sample_qpos: Callable[[np.random.Generator], np.ndarray], n_states: int = 100,
                      size: int = 32, seed: int = 0) -> dict:
@@ -143,15 +185,11 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
     input pose alone can move the hit by more than 1e-5 m)."""
     origin, directions = camera_rays(camera, size)
     directions = directions.reshape(-1, 3)
-    mj_data = mujoco.MjData(mj_model)
-    rng = np.random.default_rng(seed)
-    poses, references = [], []
-    for _ in range(n_states):
-        mj_data.qpos[:] = sample_qpos(rng)
-        mujoco.mj_kinematics(mj_model, mj_data)
-        poses.append((mj_data.geom_xpos.astype(np.float32), mj_data.geom_xmat.astype(np.float32)))
-        references.append(_mj_multiray(mj_model, mj_data, origin, directions))
-    geom_xpos, geom_xmat = (np.stack(x) for x in zip(*poses, strict=True))
+    references = []
+    geom_xpos, geom_xmat = _random_geom_poses(
+        mj_model, sample_qpos, n_states, seed,
+        lambda data: references.append(_mj_multiray(mj_model, data, origin, directions)),
+    )
     reference_ids, reference_distances, cosines = (np.stack(x) for x in zip(*references, strict=True))
     hits = jax.jit(jax.vmap(make_depth_and_ids(mj_model, camera, size)))
     ids, distances = (np.asarray(x).reshape(n_states, -1) for x in hits(geom_xpos, geom_xmat))
@@ -179,10 +217,15 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=100)
     parser.add_argument("--size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tiles", type=int, metavar="SUPERSAMPLE",
+                        help="instead: the tile kernel against the XLA caster at this many rays per pixel side")
     args = parser.parse_args()
     mj_model, camera = load_scene(args.scene)
-    report = mj_ray_agreement(mj_model, camera, lambda rng: random_qpos(rng, mj_model), args.states,
-                              args.size, args.seed)
+    sample = lambda rng: random_qpos(rng, mj_model)  # noqa: E731
+    if args.tiles:
+        report = tiles_agreement(mj_model, camera, sample, args.states, args.size, args.tiles, args.seed)
+    else:
+        report = mj_ray_agreement(mj_model, camera, sample, args.states, args.size, args.seed)
     print(json.dumps(report, indent=2))
 
 

@@ -9,7 +9,7 @@ import pytest
 import envs
 from benchmarks.render_throughput import random_poses
 from envs import render, render_tiles
-from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene
+from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene, load_scene, random_qpos, tiles_agreement
 
 
 @pytest.fixture(scope="module")
@@ -32,12 +32,10 @@ def test_tiles_render_the_xla_casters_images(dclaw_like, size, supersample):
 
 @pytest.mark.parametrize("task", list(envs.TASKS))
 def test_tiles_render_every_tasks_images(task):
-    env = envs.load(task)
-    poses = random_poses(env.mj_model, 2)
-    np.testing.assert_array_equal(
-        _images(env.mj_model, env.task.camera, poses, 16, 2, "tiles"),
-        _images(env.mj_model, env.task.camera, poses, 16, 2, "xla"),
-    )
+    mj_model, camera = load_scene(task)
+    report = tiles_agreement(mj_model, camera, lambda rng: random_qpos(rng, mj_model), 2, 16, 2)
+    assert report["max_channel_difference"] == 0 and report["share_of_pixels_differing"] == 0
+    assert 0 < report["geoms_tested_per_tile"] < report["moving_geoms"]
 
 
 def test_a_scene_that_never_moves_is_its_pre_cast_image():
