@@ -196,9 +196,10 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
 
     names = PROBE_TASKS[task]
     train_latents, test_latents = latents(train_images), latents(test_images)
-    r2 = vae.linear_probe_r2(
-        train_latents, probe_targets(train_labels, names), test_latents, probe_targets(test_labels, names)
-    )
+    train_targets = probe_targets(train_labels, names)
+    r2 = vae.linear_probe_r2(train_latents, train_targets, test_latents, probe_targets(test_labels, names))
+    # Far above the held-out R^2, the latent codes the training images' poses but not a new image's.
+    train_r2 = vae.linear_probe_r2(train_latents, train_targets, train_latents, train_targets)
 
     # The three prongs look alike but for their colours: (cos, sin) of 3 x angle is the part of the
     # angle that the shape alone shows. A diagnostic, not part of the pass test.
@@ -213,6 +214,7 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
         "loss_last_10": float(loss[-10:].mean()),
         "probe_targets": [f"{'cos/sin ' if t == 'angle' else ''}{t}" for t in names],
         "held_out_r2": [float(x) for x in r2],
+        "training_images_r2": [float(x) for x in train_r2],
         "passed": bool(np.all(r2 >= 0.8)),
         "held_out_r2_cos_sin_3_angle": [float(x) for x in shape_r2],
         "image_seconds": image_seconds,
