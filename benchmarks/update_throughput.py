@@ -48,7 +48,7 @@ from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
-CONV_IMPLS: tuple[ConvImpl, ...] = ("lax", "patches", "patches_conv", "taps")
+CONV_IMPLS: tuple[ConvImpl, ...] = ("lax", "patches", "patches_conv")
 ROW = "{:36s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
 
 

@@ -12,17 +12,16 @@ from typing import Literal, get_args
 
 # How every 3x3 conv and transposed conv is computed (r3l_jax.networks): 'lax' is nn.Conv and
 # nn.ConvTranspose; 'patches' and 'patches_conv' take each output pixel's window (by strided slices,
-# or by lax.conv_general_dilated_patches) and multiply the windows by the kernel in one matmul;
-# 'taps' sums one matmul per kernel tap over strided slices of the input, never writing the windows.
-# Same function, same parameters: a checkpoint of one loads into another. Under jax.vmap over seeds
-# the lax conv becomes a grouped convolution, slow on XLA:GPU; the matmuls become batched matmuls.
-ConvImpl = Literal["lax", "patches", "patches_conv", "taps"]
+# or by lax.conv_general_dilated_patches) and multiply the windows by the kernel in one matmul. Same
+# function, same parameters: a checkpoint of one loads into another. Under jax.vmap over seeds the
+# lax conv becomes a grouped convolution, slow on XLA:GPU; the matmul becomes a batched matmul.
+ConvImpl = Literal["lax", "patches", "patches_conv"]
 # 'patches' is the default. One SAC update (batch 256, 32x32, filters 64) on a shared 2-core XLA:CPU:
 # 0.7x to 1.4x 'lax' for one seed (about 1x in most runs), 1.8x to 2.9x for two vmapped seeds, 40x
 # inside a rolled lax.scan; 'patches_conv' 0.2x (it takes the windows with a depthwise identity conv,
-# a grouped conv itself, slow on XLA:CPU). 'taps' ran RND's and VICE's updates at 0.5x to 0.65x
-# 'patches' there (nine small matmuls instead of one); it is for accelerators, where the windows'
-# memory traffic is what the patch convs spend most of their time on.
+# a grouped conv itself, slow on XLA:CPU). A conv summed over its nine kernel taps (one matmul each,
+# no window array) was tried and dropped: 0.5x to 0.65x 'patches' on that CPU, and on one H100 the
+# task policy's 10-seed update ran at 0.52x (benchmarks/results/update_throughput_taps_h100.txt).
 DEFAULT_CONV_IMPL: ConvImpl = "patches"
 # What the convs multiply: 'float32', or 'bfloat16' windows and kernels with float32 accumulation
 # (parameters, biases, everything after the conv trunks and all optimizer state stay float32).

@@ -6,10 +6,9 @@ All modules take batched inputs (leading axes first). Images are uint8 HxWx3 and
 Convs come in implementations of one function with one parameter layout (`Config.conv_impl`),
 computed in float32 or with bfloat16 inputs (`Config.conv_dtype`):
 'lax' is `nn.Conv` / `nn.ConvTranspose`; 'patches' and 'patches_conv' are `PatchConv`, a patch
-extraction without parameters followed by one matmul with the kernel; 'taps' is `PatchConv` as one
-matmul per kernel tap, summed. Under `jax.vmap` over parameters (one set per seed) the lax conv
-becomes a grouped convolution, which XLA:GPU runs slowly (its backward pass worse); the matmuls
-become batched matmuls.
+extraction without parameters followed by one matmul with the kernel. Under `jax.vmap` over
+parameters (one set per seed) the lax conv becomes a grouped convolution, which XLA:GPU runs slowly
+(its backward pass worse); the matmul becomes a batched matmul.
 """
 
 from __future__ import annotations
@@ -76,21 +75,17 @@ def transposed_same_low_padding(kernel_size: int, stride: int) -> int:
     return min(kernel_size - 1, math.ceil((kernel_size + stride - 2) / 2))
 
 
-def padded_window_taps(x: jax.Array, window: Sequence[int], strides: Sequence[int], padding: Pads):
-    """[..., H, W, C] -> ((i, j), [..., OH, OW, C]) for each tap (i, j) of the window, in row-major
-    order: the input pixel that tap reads for every output pixel, from the zero-padded input."""
-    x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + list(padding) + [(0, 0)])
-    out_h, out_w = ((n - w) // s + 1 for n, w, s in zip(x.shape[-3:-1], window, strides, strict=True))
-    for i in range(window[0]):
-        rows = lax.slice_in_dim(x, i, i + (out_h - 1) * strides[0] + 1, strides[0], axis=x.ndim - 3)
-        for j in range(window[1]):
-            yield (i, j), lax.slice_in_dim(rows, j, j + (out_w - 1) * strides[1] + 1, strides[1], axis=x.ndim - 2)
-
-
 def patches_by_slicing(x: jax.Array, window: Sequence[int], strides: Sequence[int], padding: Pads) -> jax.Array:
     """[..., H, W, C] -> [..., OH, OW, wh*ww*C]: each output pixel's window of the zero-padded input,
     ordered (wh, ww, C) as an HWIO kernel's rows."""
-    return jnp.concatenate([tap for _, tap in padded_window_taps(x, window, strides, padding)], axis=-1)
+    x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + list(padding) + [(0, 0)])
+    out_h, out_w = ((n - w) // s + 1 for n, w, s in zip(x.shape[-3:-1], window, strides, strict=True))
+    windows = []
+    for i in range(window[0]):
+        for j in range(window[1]):
+            rows = lax.slice_in_dim(x, i, i + (out_h - 1) * strides[0] + 1, strides[0], axis=x.ndim - 3)
+            windows.append(lax.slice_in_dim(rows, j, j + (out_w - 1) * strides[1] + 1, strides[1], axis=x.ndim - 2))
+    return jnp.concatenate(windows, axis=-1)
 
 
 def patches_by_conv(x: jax.Array, window: Sequence[int], strides: Sequence[int], padding: Pads) -> jax.Array:
@@ -106,17 +101,6 @@ def patches_by_conv(x: jax.Array, window: Sequence[int], strides: Sequence[int],
 PATCH_EXTRACTORS = {"patches": patches_by_slicing, "patches_conv": patches_by_conv}
 
 
-def conv_by_taps(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, dtype: ConvDtype) -> jax.Array:
-    """The conv as a sum over kernel taps of (strided slice of the padded input) @ (that tap's
-    [cin, cout] matrix): no window array, so nothing of kh*kw times the input's size is written."""
-    kernel = kernel.astype(dtype)
-    terms = (
-        jnp.einsum("...c,co->...o", tap, kernel[i, j], preferred_element_type=jnp.float32)
-        for (i, j), tap in padded_window_taps(x.astype(dtype), kernel.shape[:2], strides, padding)
-    )
-    return functools.reduce(jnp.add, terms)
-
-
 def kernel_rows(kernel: jax.Array, impl: ConvImpl) -> jax.Array:
     """HWIO kernel -> [kh*kw*cin, cout], rows in the order of that impl's patch features."""
     if impl == "patches_conv":
@@ -127,10 +111,7 @@ def kernel_rows(kernel: jax.Array, impl: ConvImpl) -> jax.Array:
 def patch_conv(
     x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, impl: ConvImpl, dtype: ConvDtype
 ) -> jax.Array:
-    """A conv (HWIO kernel, no bias) as patch extraction and one matmul of `dtype` inputs, float32 out
-    (or, impl 'taps', as one matmul per kernel tap)."""
-    if impl == "taps":
-        return conv_by_taps(x, kernel, strides, padding, dtype)
+    """A conv (HWIO kernel, no bias) as patch extraction and one matmul of `dtype` inputs, float32 out."""
     patches = PATCH_EXTRACTORS[impl](x.astype(dtype), kernel.shape[:2], strides, padding)
     rows = kernel_rows(kernel, impl).astype(dtype)
     return jnp.einsum("...k,ko->...o", patches, rows, preferred_element_type=jnp.float32)
@@ -184,7 +165,7 @@ class PatchConv(nn.Module):
     kernel_size: tuple[int, int] = (3, 3)
     strides: tuple[int, int] = (1, 1)
     transposed: bool = False
-    impl: ConvImpl = "patches"  # or 'patches_conv', 'taps'
+    impl: ConvImpl = "patches"  # or 'patches_conv'
     dtype: ConvDtype = "float32"
     kernel_init: Callable = nn.linear.default_kernel_init
     bias_init: Callable = nn.initializers.zeros_init()

@@ -17,7 +17,7 @@ from r3l_jax import rnd, sac, vae, vice
 from r3l_jax.config import Config, pixel_obs_spec, tiny
 from r3l_jax.networks import PatchConv, example_observation
 
-PATCH_IMPLS = ["patches", "patches_conv", "taps"]
+PATCH_IMPLS = ["patches", "patches_conv"]
 SIZES = (32, 16, 8, 7, 4)
 FLAX_LAYERS = {False: nn.Conv, True: nn.ConvTranspose}
 
