@@ -63,10 +63,17 @@ def checkpoint_arrays(run_dir: Path) -> list[np.ndarray]:
     ]
 
 
-def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, capsys):
-    whole, broken = tmp_path / "whole", tmp_path / "broken"
-    code, _, stderr = run_cli(whole, "--env-steps", "40")
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory) -> Path:
+    """An uninterrupted 40-step run: what a killed-and-resumed or an extended run must equal."""
+    out = tmp_path_factory.mktemp("whole") / "run"
+    code, _, stderr = run_cli(out, "--env-steps", "40")
     assert code == 0, stderr
+    return out
+
+
+def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys):
+    broken = tmp_path / "broken"
     process = run_cli(broken, "--env-steps", "40", wait=False)
     deadline = time.time() + 600
     while checkpoint.latest_step(broken) is None and time.time() < deadline and process.poll() is None:
@@ -100,9 +107,8 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, capsys):
     assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
 
 
-def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(tmp_path):
-    whole, extended = tmp_path / "whole", tmp_path / "extended"
-    assert train.main([*ARGS, "--out", str(whole), "--env-steps", "40"]) == 0
+def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole, tmp_path):
+    extended = tmp_path / "extended"
     assert train.main([*ARGS, "--out", str(extended), "--env-steps", "20"]) == 0
     assert train.main([*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]) == 0
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
