@@ -65,7 +65,8 @@ def test_save_restore_gives_identical_actions(built, tmp_path):
     obs["pixels"] = jax.random.randint(jax.random.key(1), obs["pixels"].shape, 0, 256).astype(jnp.uint8)
     # Move the parameters away from their initial values first, so restore cannot hide behind init.
     batch = {"obs": obs, "action": jnp.zeros((4, 9)), "next_obs": obs}
-    sac_state, _ = ts.make_updates(networks, CONFIG).sac(state.forward.sac, batch, jnp.ones(4), jax.random.key(2))
+    sac_update = jax.jit(ts.make_updates(networks, CONFIG).sac)
+    sac_state, _ = sac_update(state.forward.sac, batch, jnp.ones(4), jax.random.key(2))
     state = state.replace(forward=state.forward.replace(sac=sac_state), env_steps=counters.add(state.env_steps, 7))
     ts.save(str(tmp_path / "checkpoint"), state)
     restored = ts.restore(str(tmp_path / "checkpoint"), make(jax.random.key(9)))
@@ -120,7 +121,7 @@ def test_reward_composition_matches_a_hand_computation(built):
     )
     weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
     key = jax.random.key(3)
-    _, metrics = ts.make_policy_update(networks, CONFIG, replay, weights)(forward, key)
+    _, metrics = jax.jit(ts.make_policy_update(networks, CONFIG, replay, weights))(forward, key)
 
     batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size)
     logits = vice.make_reward(networks.vice, CONFIG)(forward.vice.params, batch["obs"])
