@@ -48,7 +48,7 @@ from mujoco import mjx  # noqa: E402
 
 from envs import render_tiles  # noqa: E402
 from envs.render import BACKGROUND_RGB, Camera, camera_rays, make_renderer  # noqa: E402
-from envs.render_check import load_scene, random_qpos  # noqa: E402
+from envs.render_check import load_scene, random_geom_poses  # noqa: E402
 
 SIZES = (16, 32, 64)
 SUPERSAMPLES = (1, 4)
@@ -57,19 +57,6 @@ QUICK_BATCHES = (1, 10)
 OPENGL_MAX_FRAMES = 100
 OURS = ("jax_tiles", "jax_raycast")
 METHODS = (*OURS, "mjx_ray", "opengl")
-
-
-def random_poses(mj_model: mujoco.MjModel, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Geom positions (n, ngeom, 3) and rotations (n, ngeom, 3, 3), float32, of n random states."""
-    rng = np.random.default_rng(seed)
-    mj_data = mujoco.MjData(mj_model)
-    positions, rotations = [], []
-    for _ in range(n):
-        mj_data.qpos[:] = random_qpos(rng, mj_model)
-        mujoco.mj_kinematics(mj_model, mj_data)
-        positions.append(mj_data.geom_xpos.copy())
-        rotations.append(mj_data.geom_xmat.reshape(-1, 3, 3).copy())
-    return np.stack(positions).astype(np.float32), np.stack(rotations).astype(np.float32)
 
 
 def _box_filter(rgb, size: int, supersample: int):
@@ -184,7 +171,7 @@ def run(
     """Times every row; with ``out``, the rows so far are written there after each one (a run
     cut short still leaves its numbers)."""
     mj_model, camera = load_scene(scene)
-    poses = random_poses(mj_model, 64)
+    poses = random_geom_poses(mj_model, 64)
     on_cpu = jax.default_backend() == "cpu"
     rows, notes = [], []
 

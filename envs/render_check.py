@@ -131,16 +131,20 @@ def _mj_multiray(mj_model, mj_data, origin, directions):
     return geom_id, distance, np.abs(np.sum(normal.reshape(-1, 3) * directions, axis=-1))
 
 
-def _random_geom_poses(mj_model, sample_qpos, n_states, seed, visit=lambda mj_data: None):
-    """float32 (geom_xpos [n, ngeom, 3], geom_xmat [n, ngeom, 9]) of ``n_states`` sampled states,
-    by MuJoCo C's kinematics; ``visit`` sees each state's MjData."""
+def random_geom_poses(mj_model: mujoco.MjModel, n_states: int, seed: int = 0,
+                      sample_qpos: Callable[[np.random.Generator], np.ndarray] | None = None,
+                      visit: Callable[[mujoco.MjData], None] = lambda mj_data: None) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (geom_xpos [n, ngeom, 3], geom_xmat [n, ngeom, 3, 3]) of ``n_states`` states drawn by
+    ``sample_qpos`` (default ``random_qpos``), by MuJoCo C's kinematics; ``visit`` sees each
+    state's MjData."""
+    sample_qpos = sample_qpos or (lambda rng: random_qpos(rng, mj_model))
     mj_data = mujoco.MjData(mj_model)
     rng = np.random.default_rng(seed)
     poses = []
     for _ in range(n_states):
         mj_data.qpos[:] = sample_qpos(rng)
         mujoco.mj_kinematics(mj_model, mj_data)
-        poses.append((mj_data.geom_xpos.astype(np.float32), mj_data.geom_xmat.astype(np.float32)))
+        poses.append((mj_data.geom_xpos.astype(np.float32), mj_data.geom_xmat.reshape(-1, 3, 3).astype(np.float32)))
         visit(mj_data)
     return tuple(np.stack(x) for x in zip(*poses, strict=True))
 
@@ -154,7 +158,7 @@ def tiles_agreement(mj_model: mujoco.MjModel, camera: Camera,
     how many moving geoms a tile tested after the cone cull."""
     from envs import render_tiles
 
-    geom_xpos, geom_xmat = _random_geom_poses(mj_model, sample_qpos, n_states, seed)
+    geom_xpos, geom_xmat = random_geom_poses(mj_model, n_states, seed, sample_qpos)
     xla = jax.jit(jax.vmap(make_renderer(mj_model, camera, size, supersample, impl="xla")))(geom_xpos, geom_xmat)
     scene = render_tiles.TiledScene(mj_model, camera, size, supersample, checker_floor=True)
     tiles = jax.jit(jax.vmap(scene.render))(geom_xpos, geom_xmat)
@@ -186,8 +190,8 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
     origin, directions = camera_rays(camera, size)
     directions = directions.reshape(-1, 3)
     references = []
-    geom_xpos, geom_xmat = _random_geom_poses(
-        mj_model, sample_qpos, n_states, seed,
+    geom_xpos, geom_xmat = random_geom_poses(
+        mj_model, n_states, seed, sample_qpos,
         lambda data: references.append(_mj_multiray(mj_model, data, origin, directions)),
     )
     reference_ids, reference_distances, cosines = (np.stack(x) for x in zip(*references, strict=True))

@@ -82,8 +82,8 @@ def patches_by_slicing(x: jax.Array, window: Sequence[int], strides: Sequence[in
     out_h, out_w = ((n - w) // s + 1 for n, w, s in zip(x.shape[-3:-1], window, strides, strict=True))
     windows = []
     for i in range(window[0]):
+        rows = lax.slice_in_dim(x, i, i + (out_h - 1) * strides[0] + 1, strides[0], axis=x.ndim - 3)
         for j in range(window[1]):
-            rows = lax.slice_in_dim(x, i, i + (out_h - 1) * strides[0] + 1, strides[0], axis=x.ndim - 3)
             windows.append(lax.slice_in_dim(rows, j, j + (out_w - 1) * strides[1] + 1, strides[1], axis=x.ndim - 2))
     return jnp.concatenate(windows, axis=-1)
 

@@ -7,15 +7,21 @@ import numpy as np
 import pytest
 
 import envs
-from benchmarks.render_throughput import random_poses
 from envs import render, render_tiles
-from envs.render_check import DCLAW_LIKE_CAMERA, dclaw_like_scene, load_scene, random_qpos, tiles_agreement
+from envs.render_check import (
+    DCLAW_LIKE_CAMERA,
+    dclaw_like_scene,
+    load_scene,
+    random_geom_poses,
+    random_qpos,
+    tiles_agreement,
+)
 
 
 @pytest.fixture(scope="module")
 def dclaw_like():
     mj_model = dclaw_like_scene()
-    return mj_model, DCLAW_LIKE_CAMERA, random_poses(mj_model, 3)
+    return mj_model, DCLAW_LIKE_CAMERA, random_geom_poses(mj_model, 3)
 
 
 def _images(mj_model, camera, poses, size, supersample, impl):
@@ -43,7 +49,7 @@ def test_a_scene_that_never_moves_is_its_pre_cast_image():
         '<mujoco><worldbody><geom type="sphere" size="0.2" rgba="1 0 0 1"/></worldbody></mujoco>'
     )
     camera = render.Camera(lookat=(0.0, 0.0, 0.0), distance=1.0, azimuth=90.0, elevation=-20.0)
-    poses = random_poses(mj_model, 1)
+    poses = random_geom_poses(mj_model, 1)
     tiles = _images(mj_model, camera, poses, 16, 4, "tiles")
     np.testing.assert_array_equal(tiles, _images(mj_model, camera, poses, 16, 4, "xla"))
     centre, corner = tiles[0, 8, 8].astype(int), tiles[0, 0, 0].astype(int)
@@ -55,7 +61,7 @@ def test_the_cull_skips_most_geoms_and_no_geom_a_tile_hits():
     env = envs.load("valve")
     size, supersample = 32, 4
     scene = render_tiles.TiledScene(env.mj_model, env.task.camera, size, supersample, checker_floor=True)
-    xpos, xmat = random_poses(env.mj_model, 4)
+    xpos, xmat = random_geom_poses(env.mj_model, 4)
     meets = np.asarray(jax.vmap(scene.frame_inputs)(xpos, xmat)[1])[..., : len(scene.geoms)]
     assert meets.mean() < 0.5
     cast = render._make_caster(env.mj_model, env.task.camera, size * supersample, checker_floor=True)
