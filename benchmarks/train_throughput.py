@@ -7,9 +7,11 @@ Columns, measured side by side in one run on the same machine:
   cycle  one jitted program per alternation cycle (lax.scan over the H steps of each turn)
   step   the same pure functions, one jitted program per env step driven from Python: the
          structure of the authors' softlearning loop (sample a step, then train, in Python)
-and, to say where the time goes, the parts of one env step at the same batch: the physics alone,
-the render alone and one update of the task policy (all seeds vmapped). Each `--conv-dtypes`
-(`Config.conv_dtype`) is measured in turn.
+The summary also sets N seeds in one program against the authors' way of running N seeds: one
+Python-driven run per seed, one after another (the 1-seed `step` row), by env steps/s summed over
+the seeds. And, to say where the time goes, the parts of one env step at the same batch: the
+physics alone, the render alone and one update of the task policy (all seeds vmapped). Each
+`--conv-dtypes` (`Config.conv_dtype`) is measured in turn.
 The VAE is freshly initialised rather than pretrained: throughput does not depend on its weights.
 """
 
@@ -163,13 +165,27 @@ def main() -> None:
             if args.out:
                 with open(args.out, "w") as f:
                     json.dump(report, f, indent=2)
-    rows = [r for r in report["rows"] if "program" in r]
-    for seeds in args.seeds:
-        for dtype in configs:
-            by = {r["program"]: r for r in rows if r["seeds"] == seeds and r["conv_dtype"] == dtype}
-            if {"cycle", "step"} <= set(by):
-                ratio = by["cycle"]["env_steps_per_s_per_seed"] / by["step"]["env_steps_per_s_per_seed"]
-                print(f"{seeds} seed(s), {dtype} convs: one program is {ratio:.2f}x the Python-driven loop")
+    for line in summary_lines([r for r in report["rows"] if "program" in r]):
+        print(line)
+
+
+def summary_lines(rows: list[dict]) -> list[str]:
+    """The one program against the Python-driven loop at each seed count, and the seeds vmapped in
+    one program against the authors' structure: one Python-driven run per seed, one after another,
+    compared by env steps/s summed over the seeds."""
+    by = {(r["seeds"], r["conv_dtype"], r["program"]): r["env_steps_per_s_per_seed"] for r in rows}
+    lines = []
+    for seeds, dtype, program in by:
+        if program == "cycle" and (seeds, dtype, "step") in by:
+            ratio = by[seeds, dtype, "cycle"] / by[seeds, dtype, "step"]
+            lines.append(f"{seeds} seed(s), {dtype} convs: one program is {ratio:.2f}x the Python-driven loop")
+        if program == "cycle" and seeds > 1 and (1, dtype, "step") in by:
+            ratio = seeds * by[seeds, dtype, "cycle"] / by[1, dtype, "step"]
+            lines.append(
+                f"{seeds} seeds in one program, {dtype} convs: {ratio:.2f}x the env steps/s of {seeds} Python-driven "
+                "runs of one seed each, run one after another (the authors' structure)"
+            )
+    return lines
 
 
 if __name__ == "__main__":

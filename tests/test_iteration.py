@@ -141,3 +141,18 @@ def test_bad_iteration_settings_are_named():
         dataclasses.replace(small_config("vice"), task="cube")
     with pytest.raises(ValueError, match="turn_length must be >= 1"):
         it.IterationConfig(turn_length=0)
+
+
+def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():
+    from benchmarks.train_throughput import summary_lines
+
+    def row(seeds, program, rate):
+        return {"seeds": seeds, "conv_dtype": "float32", "program": program, "env_steps_per_s_per_seed": rate}
+
+    lines = summary_lines([row(1, "cycle", 30.0), row(1, "step", 20.0), row(10, "cycle", 8.0), row(10, "step", 4.0)])
+    assert lines == [
+        "1 seed(s), float32 convs: one program is 1.50x the Python-driven loop",
+        "10 seed(s), float32 convs: one program is 2.00x the Python-driven loop",
+        "10 seeds in one program, float32 convs: 4.00x the env steps/s of 10 Python-driven runs of one seed "
+        "each, run one after another (the authors' structure)",
+    ]
