@@ -22,6 +22,9 @@ ConvImpl = Literal["lax", "patches", "patches_conv"]
 # a grouped conv itself, slow on XLA:CPU). A conv summed over its nine kernel taps (one matmul each,
 # no window array) was tried and dropped: 0.5x to 0.65x 'patches' on that CPU, and on one H100 the
 # task policy's 10-seed update ran at 0.52x (benchmarks/results/update_throughput_taps_h100.txt).
+# Nor does 'lax' pay for the forward-only VICE reward on one H100: 1.04x 'patches' at 10 seeds, 0.64x
+# at one (benchmarks/results/update_throughput_vice_reward_lax_h100.txt). There the largest kernel
+# of 'patches' builds the classifier's second-layer windows, [256, 8, 8, 576] per seed.
 DEFAULT_CONV_IMPL: ConvImpl = "patches"
 # What the convs multiply: 'float32', or 'bfloat16' windows and kernels with float32 accumulation
 # (parameters, biases, everything after the conv trunks and all optimizer state stay float32).

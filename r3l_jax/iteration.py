@@ -32,6 +32,7 @@ after every 2000 env steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -167,6 +168,9 @@ def _prefixed(prefix: str, metrics: dict) -> dict:
     return {f"{prefix}/{name}": value for name, value in metrics.items()}
 
 
+# Built programs are pure, so one process asking twice for the same one (a run resumed or extended
+# in place, the tests) gets the first, with its compiled executables.
+@functools.lru_cache(maxsize=4)
 def make_iteration(
     config: IterationConfig, num_seeds: int, memory_bytes: int | None = None, mesh: Mesh | None = None
 ) -> Iteration:

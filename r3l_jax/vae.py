@@ -115,9 +115,16 @@ def make_networks(config: Config) -> VAENetworks:
 
 
 def init(networks: VAENetworks, key: jax.Array) -> VAEState:
-    key_params, key_sample = jax.random.split(key)
-    params = networks.vae.init(key_params, jnp.zeros((1,) + networks.vae.image_shape, jnp.uint8), key_sample)
-    return VAEState(params, networks.optimizer.init(params))
+    """Fresh parameters and optimizer state, as one compiled program (run op by op, the
+    initialisers compile a program per layer shape: seconds on a CPU)."""
+
+    @jax.jit
+    def fresh(key):
+        key_params, key_sample = jax.random.split(key)
+        params = networks.vae.init(key_params, jnp.zeros((1,) + networks.vae.image_shape, jnp.uint8), key_sample)
+        return VAEState(params, networks.optimizer.init(params))
+
+    return fresh(key)
 
 
 def gaussian_kl(mean: jax.Array, log_var: jax.Array) -> jax.Array:

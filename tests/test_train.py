@@ -33,13 +33,9 @@ ARGS = [
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_cli(out: Path, *extra: str, wait: bool = True):
+def start_cli(out: Path, *extra: str) -> subprocess.Popen:
     command = [sys.executable, "-m", "experiments.train", *ARGS, "--out", str(out), *extra]
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    if not wait:
-        return process
-    stdout, stderr = process.communicate(timeout=600)
-    return process.returncode, stdout, stderr
+    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def final_state(run_dir: Path):
@@ -67,14 +63,13 @@ def checkpoint_arrays(run_dir: Path) -> list[np.ndarray]:
 def whole(tmp_path_factory) -> Path:
     """An uninterrupted 40-step run: what a killed-and-resumed or an extended run must equal."""
     out = tmp_path_factory.mktemp("whole") / "run"
-    code, _, stderr = run_cli(out, "--env-steps", "40")
-    assert code == 0, stderr
+    assert train.main([*ARGS, "--out", str(out), "--env-steps", "40"]) == 0
     return out
 
 
 def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys):
     broken = tmp_path / "broken"
-    process = run_cli(broken, "--env-steps", "40", wait=False)
+    process = start_cli(broken, "--env-steps", "40")
     deadline = time.time() + 600
     while checkpoint.latest_step(broken) is None and time.time() < deadline and process.poll() is None:
         time.sleep(0.2)
@@ -82,8 +77,9 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys
     process.wait()
     stopped_at = checkpoint.latest_step(broken)
     assert stopped_at is not None and stopped_at < 40, "the run should be killed before it finished"
-    code, _, stderr = run_cli(broken, "--env-steps", "40", "--resume")
-    assert code == 0, stderr
+    # Resumed in this process, which built the same program for `whole`: only the killed run pays
+    # a second compile.
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 0
     assert checkpoint.latest_step(broken) == checkpoint.latest_step(whole) == 40
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(broken), strict=True):
         np.testing.assert_array_equal(a, b)
