@@ -33,9 +33,10 @@ ARGS = [
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def start_cli(out: Path, *extra: str) -> subprocess.Popen:
+def start_cli(out: Path, stderr_path: Path, *extra: str) -> subprocess.Popen:
     command = [sys.executable, "-m", "experiments.train", *ARGS, "--out", str(out), *extra]
-    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with open(stderr_path, "w") as stderr:
+        return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
 
 
 def final_state(run_dir: Path):
@@ -69,14 +70,14 @@ def whole(tmp_path_factory) -> Path:
 
 def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys):
     broken = tmp_path / "broken"
-    process = start_cli(broken, "--env-steps", "40")
+    process = start_cli(broken, tmp_path / "stderr.txt", "--env-steps", "40")
     deadline = time.time() + 600
     while checkpoint.latest_step(broken) is None and time.time() < deadline and process.poll() is None:
         time.sleep(0.2)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     stopped_at = checkpoint.latest_step(broken)
-    assert stopped_at is not None and stopped_at < 40, "the run should be killed before it finished"
+    assert stopped_at is not None and stopped_at < 40, (tmp_path / "stderr.txt").read_text()
     # Resumed in this process, which built the same program for `whole`: only the killed run pays
     # a second compile.
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 0
