@@ -13,6 +13,7 @@ LeakyReLU is applied to the decoder's output logits.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -114,17 +115,13 @@ def make_networks(config: Config) -> VAENetworks:
     return VAENetworks(net, optax.adam(vae.learning_rate))
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def init(networks: VAENetworks, key: jax.Array) -> VAEState:
-    """Fresh parameters and optimizer state, as one compiled program (run op by op, the
-    initialisers compile a program per layer shape: seconds on a CPU)."""
-
-    @jax.jit
-    def fresh(key):
-        key_params, key_sample = jax.random.split(key)
-        params = networks.vae.init(key_params, jnp.zeros((1,) + networks.vae.image_shape, jnp.uint8), key_sample)
-        return VAEState(params, networks.optimizer.init(params))
-
-    return fresh(key)
+    """Fresh parameters and optimizer state, as one compiled program per `networks` (run op by op,
+    the initialisers compile a program per layer shape: seconds on a CPU)."""
+    key_params, key_sample = jax.random.split(key)
+    params = networks.vae.init(key_params, jnp.zeros((1,) + networks.vae.image_shape, jnp.uint8), key_sample)
+    return VAEState(params, networks.optimizer.init(params))
 
 
 def gaussian_kl(mean: jax.Array, log_var: jax.Array) -> jax.Array:
