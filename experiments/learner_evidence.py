@@ -8,6 +8,9 @@
 * RND: after training on one set of images, the error on it falls and stays higher on unseen ones.
 * VAE: reconstruction loss falls, and a linear probe from the frozen latent mean reaches held-out
   R^2 >= 0.8 on the object's pose: (cos, sin) of the valve angle; (x, y, cos, sin) of the free object.
+  `--vae-betas` trains one VAE per beta on the same images. Beside the pass test, two diagnostics
+  say why a probe fails: a linear probe from the raw pixels (how linear the pose is in the image)
+  and a k-nearest-neighbour probe from the latent (whether the latent holds the pose at all).
 
 Task images come from `envs.goals` (`make_goal_examples`, `make_random_state_images`); the probe's
 labels are the object's pose in each random state.
@@ -176,7 +179,12 @@ def rnd_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     }
 
 
-def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int) -> dict:
+def flat_pixels(images) -> np.ndarray:
+    return np.asarray(images, np.float32).reshape(len(images), -1) / 255.0
+
+
+def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int, betas=(None,)) -> dict:
+    """One VAE per beta of `betas` (None: `config.vae.beta`), all trained on the same images."""
     _, random_states = source
     keys = jax.random.split(key, 4)
     start = time.perf_counter()
@@ -184,42 +192,57 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     train_images, train_labels = split_images(random_states(task, keys[0], n))
     test_images, test_labels = split_images(random_states(task, keys[1], n // 4, independent=True))
     image_seconds = time.perf_counter() - start
-    networks = vae.make_networks(config)
-    state, history = vae.pretrain(networks, config, vae.init(networks, keys[2]), train_images, keys[3], steps)
-    train_seconds = time.perf_counter() - start - image_seconds
-    encode = jax.jit(lambda p, x: vae.encode(networks, p, x))
-
-    def latents(images):
-        return np.concatenate(
-            [np.asarray(encode(state.params, images[i : i + 256])) for i in range(0, len(images), 256)]
-        )
-
     names = PROBE_TASKS[task]
-    train_latents, test_latents = latents(train_images), latents(test_images)
-    train_targets = probe_targets(train_labels, names)
-    r2 = vae.linear_probe_r2(train_latents, train_targets, test_latents, probe_targets(test_labels, names))
-    # Far above the held-out R^2, the latent codes the training images' poses but not a new image's.
-    train_r2 = vae.linear_probe_r2(train_latents, train_targets, train_latents, train_targets)
+    train_targets, test_targets = probe_targets(train_labels, names), probe_targets(test_labels, names)
 
     # The three prongs look alike but for their colours: (cos, sin) of 3 x angle is the part of the
     # angle that the shape alone shows. A diagnostic, not part of the pass test.
     def threefold(labels):
         return probe_targets({"angle": 3 * np.asarray(labels["angle"])}, ("angle",))
 
-    shape_r2 = vae.linear_probe_r2(train_latents, threefold(train_labels), test_latents, threefold(test_labels))
-    loss = history["vae/loss"]
-    return {
-        "steps": steps,
-        "loss_first_10": float(loss[:10].mean()),
-        "loss_last_10": float(loss[-10:].mean()),
-        "probe_targets": [f"{'cos/sin ' if t == 'angle' else ''}{t}" for t in names],
-        "held_out_r2": [float(x) for x in r2],
-        "training_images_r2": [float(x) for x in train_r2],
-        "passed": bool(np.all(r2 >= 0.8)),
-        "held_out_r2_cos_sin_3_angle": [float(x) for x in shape_r2],
-        "image_seconds": image_seconds,
-        "train_seconds_with_compile": train_seconds,
-    }
+    # How linear the pose is in the image itself, the ceiling a linear map of pixels reaches.
+    pixel_r2 = vae.linear_probe_r2(flat_pixels(train_images), train_targets, flat_pixels(test_images), test_targets)
+    results = {"image_seconds": image_seconds, "pixel_linear_probe_held_out_r2": [float(x) for x in pixel_r2]}
+    for beta in betas:
+        beta_vae = config.vae if beta is None else dataclasses.replace(config.vae, beta=beta)
+        beta_config = dataclasses.replace(config, vae=beta_vae)
+        networks = vae.make_networks(beta_config)
+        start = time.perf_counter()
+        state, history = vae.pretrain(networks, beta_config, vae.init(networks, keys[2]), train_images, keys[3], steps)
+        train_seconds = time.perf_counter() - start
+        encode = jax.jit(lambda p, x, networks=networks: vae.encode(networks, p, x))
+
+        def latents(images, params=state.params, encode=encode):
+            return np.concatenate([np.asarray(encode(params, images[i : i + 256])) for i in range(0, len(images), 256)])
+
+        train_latents, test_latents = latents(train_images), latents(test_images)
+        r2 = vae.linear_probe_r2(train_latents, train_targets, test_latents, test_targets)
+        # Far above the held-out R^2, the latent codes the training images' poses but not a new image's.
+        train_r2 = vae.linear_probe_r2(train_latents, train_targets, train_latents, train_targets)
+        shape_r2 = vae.linear_probe_r2(train_latents, threefold(train_labels), test_latents, threefold(test_labels))
+        neighbour_r2 = vae.nearest_neighbour_r2(train_latents, train_targets, test_latents, test_targets)
+        loss = history["vae/loss"]
+        results[f"beta={beta_config.vae.beta:g}"] = {
+            "steps": steps,
+            "likelihood": beta_config.vae.likelihood,
+            "loss_first_10": float(loss[:10].mean()),
+            "loss_last_10": float(loss[-10:].mean()),
+            "probe_targets": [f"{'cos/sin ' if t == 'angle' else ''}{t}" for t in names],
+            "held_out_r2": [float(x) for x in r2],
+            "training_images_r2": [float(x) for x in train_r2],
+            "passed": bool(np.all(r2 >= 0.8)),
+            "held_out_r2_cos_sin_3_angle": [float(x) for x in shape_r2],
+            "nearest_neighbour_held_out_r2": [float(x) for x in neighbour_r2],
+            "train_seconds_with_compile": train_seconds,
+        }
+    return results
+
+
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
 
 
 def main() -> None:
@@ -235,6 +258,8 @@ def main() -> None:
     parser.add_argument("--vae-lr", type=float, default=1e-4)
     parser.add_argument("--vae-latent", type=int, default=16, help="the authors: 16 fixed valve, 32 free object")
     parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
+    parser.add_argument("--vae-betas", type=positive_float, nargs="+", help="one VAE per beta (default: 0.5)")
+    parser.add_argument("--vae-likelihood", choices=["bernoulli", "gaussian"], default="bernoulli")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)
     parser.add_argument("--conv-dtype", choices=CONV_DTYPES, default="float32")
@@ -247,6 +272,7 @@ def main() -> None:
         learning_rate=args.vae_lr,
         latent_dim=args.vae_latent,
         upsampling=args.vae_upsampling,
+        likelihood=args.vae_likelihood,
     )
     config = dataclasses.replace(config, vae=vae_config)
     source = task_source() if use_tasks else synthetic_source(32)
@@ -266,7 +292,8 @@ def main() -> None:
         if "rnd" in args.only:
             results[f"rnd/{task}"] = rnd_evidence(config, source, task, k_rnd, args.rnd_steps, n)
         if "vae" in args.only and task in PROBE_TASKS:
-            results[f"vae/{task}"] = vae_evidence(config, source, task, k_vae, args.vae_steps, n)
+            betas = args.vae_betas or (None,)
+            results[f"vae/{task}"] = vae_evidence(config, source, task, k_vae, args.vae_steps, n, betas)
         print(json.dumps({k: v for k, v in results.items() if task in k}, default=float), flush=True)
     with open(args.out, "w") as f:
         json.dump(results, f, indent=2, default=float)

@@ -215,13 +215,17 @@ def pretrain(
     return state, {k: np.asarray([m[k] for m in history]) for k in history[0]}
 
 
+def held_out_r2(train_y: np.ndarray, test_y: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """R^2 = 1 - sum (y - y^)^2 / sum (y - mean_train(y))^2 per target, on the test set."""
+    residual = np.asarray(test_y) - np.asarray(predicted)
+    total = np.asarray(test_y) - np.asarray(train_y).mean(axis=0)
+    return 1.0 - np.sum(residual**2, axis=0) / np.sum(total**2, axis=0)
+
+
 def linear_probe_r2(
     train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, ridge: float = 1e-3
 ) -> np.ndarray:
-    """Held-out R^2 per target of a ridge-regularised affine map from features to targets.
-
-    R^2 = 1 - sum (y - y^)^2 / sum (y - mean_train(y))^2, computed on the test set.
-    """
+    """Held-out R^2 per target of a ridge-regularised affine map from features to targets."""
 
     def with_bias(x):
         return np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
@@ -229,6 +233,23 @@ def linear_probe_r2(
     design = with_bias(np.asarray(train_x, np.float64))
     gram = design.T @ design + ridge * len(design) * np.eye(design.shape[1])
     weights = np.linalg.solve(gram, design.T @ np.asarray(train_y, np.float64))
-    residual = np.asarray(test_y) - with_bias(np.asarray(test_x, np.float64)) @ weights
-    total = np.asarray(test_y) - np.asarray(train_y).mean(axis=0)
-    return 1.0 - np.sum(residual**2, axis=0) / np.sum(total**2, axis=0)
+    return held_out_r2(train_y, test_y, with_bias(np.asarray(test_x, np.float64)) @ weights)
+
+
+def nearest_neighbour_r2(
+    train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, k: int = 10
+) -> np.ndarray:
+    """Held-out R^2 per target of the mean target of the k nearest training features (Euclidean):
+    whether the features hold the targets at all, linearly or not."""
+    train_x, train_targets = jnp.asarray(train_x, jnp.float32), jnp.asarray(train_y, jnp.float32)
+    squared_norms = jnp.sum(train_x**2, axis=1)
+
+    @jax.jit
+    def predict(x):
+        distances = squared_norms[None] - 2 * x @ train_x.T  # + |x|^2, the same for every neighbour
+        _, index = jax.lax.top_k(-distances, k)
+        return jnp.mean(train_targets[index], axis=1)
+
+    test_x = np.asarray(test_x, np.float32)
+    predicted = np.concatenate([np.asarray(predict(test_x[i : i + 1024])) for i in range(0, len(test_x), 1024)])
+    return held_out_r2(train_y, test_y, predicted)

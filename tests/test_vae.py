@@ -76,6 +76,8 @@ def test_linear_probe_r2():
     r2 = vae.linear_probe_r2(x[:150], y[:150], x[150:], y[150:], ridge=1e-8)
     np.testing.assert_allclose(r2[0], 1.0, atol=1e-6)  # affine target: perfect
     assert r2[1] < 0.2  # x^2 is not linear in x
+    neighbours = vae.nearest_neighbour_r2(x[:150], y[:150], x[150:], y[150:], k=3)
+    assert neighbours[1] > 0.5 and neighbours[1] > r2[1] + 0.3  # but it is a function of x
 
 
 def test_bad_image_shape_is_a_clear_error(setup):
