@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import importlib.util
 import json
+import sys
 import time
 
 import jax
@@ -277,6 +278,7 @@ def main() -> None:
     config = dataclasses.replace(config, vae=vae_config)
     source = task_source() if use_tasks else synthetic_source(32)
     results = {
+        "command": " ".join(["python -m experiments.learner_evidence", *sys.argv[1:]]),
         "device": jax.devices()[0].device_kind,
         "images": "tasks" if use_tasks else "synthetic",
         **vars(args),
