@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib.util
 import json
 import sys
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -180,12 +182,16 @@ def rnd_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     }
 
 
+def latent_means(encode: Callable, params, images, chunk: int = 256) -> np.ndarray:
+    return np.concatenate([np.asarray(encode(params, images[i : i + chunk])) for i in range(0, len(images), chunk)])
+
+
 def flat_pixels(images) -> np.ndarray:
     return np.asarray(images, np.float32).reshape(len(images), -1) / 255.0
 
 
-def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int, betas=(None,)) -> dict:
-    """One VAE per beta of `betas` (None: `config.vae.beta`), all trained on the same images."""
+def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, n: int, betas) -> dict:
+    """One VAE per beta of `betas`, all trained on the same images."""
     _, random_states = source
     keys = jax.random.split(key, 4)
     start = time.perf_counter()
@@ -205,25 +211,20 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     pixel_r2 = vae.linear_probe_r2(flat_pixels(train_images), train_targets, flat_pixels(test_images), test_targets)
     results = {"image_seconds": image_seconds, "pixel_linear_probe_held_out_r2": [float(x) for x in pixel_r2]}
     for beta in betas:
-        beta_vae = config.vae if beta is None else dataclasses.replace(config.vae, beta=beta)
-        beta_config = dataclasses.replace(config, vae=beta_vae)
+        beta_config = dataclasses.replace(config, vae=dataclasses.replace(config.vae, beta=beta))
         networks = vae.make_networks(beta_config)
         start = time.perf_counter()
         state, history = vae.pretrain(networks, beta_config, vae.init(networks, keys[2]), train_images, keys[3], steps)
         train_seconds = time.perf_counter() - start
-        encode = jax.jit(lambda p, x, networks=networks: vae.encode(networks, p, x))
-
-        def latents(images, params=state.params, encode=encode):
-            return np.concatenate([np.asarray(encode(params, images[i : i + 256])) for i in range(0, len(images), 256)])
-
-        train_latents, test_latents = latents(train_images), latents(test_images)
+        encode = jax.jit(functools.partial(vae.encode, networks))
+        train_latents, test_latents = (latent_means(encode, state.params, x) for x in (train_images, test_images))
         r2 = vae.linear_probe_r2(train_latents, train_targets, test_latents, test_targets)
         # Far above the held-out R^2, the latent codes the training images' poses but not a new image's.
         train_r2 = vae.linear_probe_r2(train_latents, train_targets, train_latents, train_targets)
         shape_r2 = vae.linear_probe_r2(train_latents, threefold(train_labels), test_latents, threefold(test_labels))
         neighbour_r2 = vae.nearest_neighbour_r2(train_latents, train_targets, test_latents, test_targets)
         loss = history["vae/loss"]
-        results[f"beta={beta_config.vae.beta:g}"] = {
+        results[f"beta={beta:g}"] = {
             "steps": steps,
             "likelihood": beta_config.vae.likelihood,
             "loss_first_10": float(loss[:10].mean()),
@@ -294,7 +295,7 @@ def main() -> None:
         if "rnd" in args.only:
             results[f"rnd/{task}"] = rnd_evidence(config, source, task, k_rnd, args.rnd_steps, n)
         if "vae" in args.only and task in PROBE_TASKS:
-            betas = args.vae_betas or (None,)
+            betas = args.vae_betas or (config.vae.beta,)
             results[f"vae/{task}"] = vae_evidence(config, source, task, k_vae, args.vae_steps, n, betas)
         print(json.dumps({k: v for k, v in results.items() if task in k}, default=float), flush=True)
     with open(args.out, "w") as f:
