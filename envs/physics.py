@@ -73,13 +73,13 @@ def make_mjx_physics(model: mujoco.MjModel, substeps: int) -> Physics:
     """MJX traced into the program: the launch is the whole step, the collection passes it on."""
     mjx_model = mjx.put_model(model)
 
-    def launch(qpos, qvel, ctrl):
+    def step(qpos, qvel, ctrl):
         data = mjx.make_data(mjx_model).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
         data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(mjx_model, d), data)
         return data.qpos, data.qvel
 
     # Nothing runs on the host, so nothing needs ordering.
-    return Physics(launch, launch, lambda stepped, after=(): stepped, lambda stepped: jnp.array(True))
+    return Physics(step, step, lambda stepped, after=(): stepped, lambda stepped: jnp.array(True))
 
 
 class _HostStepper:
