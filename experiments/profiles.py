@@ -38,6 +38,10 @@ CPU_IMAGE_SIZE = 16  # the valve's angle, each bead and the object's pose stay l
 # How long a run lasts and how often it evaluates and saves: none of them changes a training
 # number, so a resumed run may change them (a larger env_steps extends a finished run).
 SCHEDULE_FIELDS = ("env_steps", "eval_every", "checkpoint_every")
+# How fast a run goes, never its numbers (tests/test_iteration.py proves them bitwise equal): a
+# resumed run may change them, and a run directory written before one existed still resumes.
+SPEED_FIELDS = ("iteration.overlap_physics",)
+RESUMABLE_CHANGES = SCHEDULE_FIELDS + SPEED_FIELDS
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,9 +104,18 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys
     assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
 
 
+def forget_overlap_physics(run_dir: Path) -> None:
+    """Make `run_dir` look written before `iteration.overlap_physics` existed."""
+    for path in [run_dir / train.CONFIG_FILE, *(run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG_FILE}")]:
+        stored = json.loads(path.read_text())
+        del stored["iteration"]["overlap_physics"]
+        path.write_text(json.dumps(stored))
+
+
 def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole, tmp_path):
     extended = tmp_path / "extended"
     assert train.main([*ARGS, "--out", str(extended), "--env-steps", "20"]) == 0
+    forget_overlap_physics(extended)  # a speed setting: its absence must not block the resume
     assert train.main([*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]) == 0
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
         np.testing.assert_array_equal(a, b)
