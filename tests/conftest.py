@@ -8,6 +8,7 @@ XLA:CPU produced NaN in a SAC update that is finite at every other level.)
 
 The tests run in two pytest-xdist workers, a test file to each (pyproject's addopts): on a
 2-core machine that halves the suite's time. `python -m pytest -n 0` runs them in one process.
+Every run lists its 15 slowest tests, to keep the suite within its 15 minutes on such a machine.
 """
 
 import os
