@@ -12,25 +12,9 @@ Every run lists its 15 slowest tests, to keep the suite within its 15 minutes on
 """
 
 import os
-import shutil
-import tempfile
 
 _FAST_COMPILE = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 # On an accelerator, each worker takes device memory as it needs it, not most of it at start.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-
-# Several tests compile the same program (an MJX step, a learner's update): XLA's persistent cache
-# compiles it once. One directory per test run, made by the process that starts the run (the
-# workers inherit it) and removed when the run ends.
-_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
-_OWN_CACHE = _CACHE_ENV not in os.environ
-if _OWN_CACHE:
-    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="r3l_jax_tests_xla_")
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
-
-
-def pytest_sessionfinish(session):
-    if _OWN_CACHE:
-        shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)
