@@ -1,7 +1,8 @@
 """Env steps/s and gradient steps/s of the whole R3L iteration, one program against a Python loop.
 
     python -m benchmarks.train_throughput [--seeds 1 10] [--method r3l] [--profile paper] [--cycles 3]
-                                          [--conv-dtypes float32 bfloat16] [--physics-overlap on off]
+                                          [--conv-impls patches mixed] [--conv-dtypes float32 bfloat16]
+                                          [--physics-overlap on off]
                                           [--out train_throughput.json]
 
 Columns, measured side by side in one run on the same machine:
@@ -12,8 +13,9 @@ The summary also sets N seeds in one program against the authors' way of running
 Python-driven run per seed, one after another (the 1-seed `step` row), by env steps/s summed over
 the seeds. And, to say where the time goes, the parts of one env step at the same batch: the
 physics alone, the render alone and one update of the task policy (all seeds vmapped). Each
-`--conv-dtypes` (`Config.conv_dtype`) and each `--physics-overlap` (`IterationConfig.overlap_physics`:
-the updates run while the C engine steps, or after it) is measured in turn.
+`--conv-impls` (`Config.conv_impl`), `--conv-dtypes` (`Config.conv_dtype`) and `--physics-overlap`
+(`IterationConfig.overlap_physics`: the updates run while the C engine steps, or after it) is
+measured in turn.
 The VAE is freshly initialised rather than pretrained: throughput does not depend on its weights.
 """
 
@@ -34,7 +36,7 @@ from experiments.profiles import PROFILES, make_run_config
 from r3l_jax import counters, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
-from r3l_jax.config import CONV_DTYPES
+from r3l_jax.config import CONV_DTYPES, CONV_IMPLS
 
 
 def _seconds_per_call(run, calls: int) -> float:
@@ -150,6 +152,7 @@ def main() -> None:
     parser.add_argument("--programs", nargs="+", default=["cycle", "step"], choices=["cycle", "step"])
     parser.add_argument("--cycles", type=int, default=3, help="timed cycles per cell (the median is reported)")
     parser.add_argument("--replay-capacity", type=int, default=20_000, help="small: throughput does not depend on it")
+    parser.add_argument("--conv-impls", nargs="+", default=["patches"], choices=CONV_IMPLS)
     parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=CONV_DTYPES)
     parser.add_argument("--physics-overlap", nargs="+", default=["on"], choices=["on", "off"])
     parser.add_argument("--out")
@@ -158,11 +161,8 @@ def main() -> None:
         parser.error("--seeds and --cycles must be >= 1")
     config = make_run_config(args.profile, args.task, args.method).iteration
     config = dataclasses.replace(config, replay_capacity=args.replay_capacity)
-    variants = [
-        {"conv_dtype": dtype, "overlap_physics": overlap}
-        for dtype in args.conv_dtypes
-        for overlap in args.physics_overlap
-    ]
+    convs = [{"conv_impl": impl, "conv_dtype": dtype} for impl in args.conv_impls for dtype in args.conv_dtypes]
+    variants = [{**conv, "overlap_physics": overlap} for conv in convs for overlap in args.physics_overlap]
     report = {
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
@@ -172,7 +172,7 @@ def main() -> None:
         "rows": [],
     }
     print(f"{report['device']} ({report['backend']}), {args.method} on {args.task}, profile {args.profile}")
-    header = f"{'seeds':>5} {'variant':>22} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18}"
+    header = f"{'seeds':>5} {'variant':>30} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18}"
     print(f"{header} {'first cycle s':>14}")
     for seeds in args.seeds:
         variant_configs = [with_variant(config, **variant) for variant in variants]
@@ -180,15 +180,15 @@ def main() -> None:
             for variant, row in zip(variants, time_iterations(variant_configs, seeds, program, args.cycles)):
                 report["rows"].append({**variant, **row})
                 print(
-                    f"{seeds:>5} {variant_name(variant):>22} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
+                    f"{seeds:>5} {variant_name(variant):>30} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
                     f"{row['grad_steps_per_s_per_seed']:>18,.1f} {row['first_cycle_s']:>14.1f}",
                     flush=True,
                 )
-        for dtype in args.conv_dtypes:  # the parts do not depend on the overlap
-            parts = time_parts(with_variant(config, dtype), seeds, calls=5)
-            report["rows"].append({"seeds": seeds, "conv_dtype": dtype, "parts": parts})
+        for conv in convs:  # the parts do not depend on the overlap
+            parts = time_parts(with_variant(config, **conv), seeds, calls=5)
+            report["rows"].append({"seeds": seeds, **conv, "parts": parts})
             print(
-                f"{seeds:>5} {dtype:>22} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, "
+                f"{seeds:>5} {conv_name(conv):>30} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, "
                 f"render ({parts['renderer']}) {1e3 * parts['render_s']:.2f} ms, "
                 f"task-policy update {1e3 * parts['update_s']:.2f} ms",
                 flush=True,
@@ -200,13 +200,19 @@ def main() -> None:
         print(line)
 
 
-def with_variant(config: it.IterationConfig, conv_dtype: str, overlap_physics: str = "on") -> it.IterationConfig:
-    learner = dataclasses.replace(config.learner, conv_dtype=conv_dtype)
+def with_variant(
+    config: it.IterationConfig, conv_impl: str, conv_dtype: str, overlap_physics: str = "on"
+) -> it.IterationConfig:
+    learner = dataclasses.replace(config.learner, conv_impl=conv_impl, conv_dtype=conv_dtype)
     return dataclasses.replace(config, learner=learner, overlap_physics=overlap_physics == "on")
 
 
+def conv_name(row: dict) -> str:
+    return f"{row['conv_impl']} {row['conv_dtype']}"
+
+
 def variant_name(row: dict) -> str:
-    return f"{row['conv_dtype']}, overlap {row['overlap_physics']}"
+    return f"{conv_name(row)}, overlap {row['overlap_physics']}"
 
 
 def summary_lines(rows: list[dict]) -> list[str]:
@@ -221,7 +227,7 @@ def summary_lines(rows: list[dict]) -> list[str]:
             off = (row["seeds"], variant_name({**row, "overlap_physics": "off"}), row["program"])
             if off in by:
                 lines.append(
-                    f"{row['seeds']} seed(s), {row['conv_dtype']} convs, {row['program']}: the physics overlapped "
+                    f"{row['seeds']} seed(s), {conv_name(row)} convs, {row['program']}: the physics overlapped "
                     f"with the updates is {row['env_steps_per_s_per_seed'] / by[off]:.2f}x the physics before them"
                 )
     for seeds, variant, program in by:

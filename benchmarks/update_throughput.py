@@ -36,6 +36,7 @@ from r3l_jax import rnd, sac, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import (
     CONV_DTYPES,
+    CONV_IMPLS,
     Config,
     ConvDtype,
     ConvImpl,
@@ -48,7 +49,6 @@ from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
-CONV_IMPLS: tuple[ConvImpl, ...] = ("lax", "patches", "patches_conv")
 ROW = "{:36s} {:>9s} {:>9s} {:>9s} {:>9s} {:>9s} {:>10s}"
 
 

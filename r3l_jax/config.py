@@ -15,7 +15,7 @@ from typing import Literal, get_args
 # or by lax.conv_general_dilated_patches) and multiply the windows by the kernel in one matmul. Same
 # function, same parameters: a checkpoint of one loads into another. Under jax.vmap over seeds the
 # lax conv becomes a grouped convolution, slow on XLA:GPU; the matmul becomes a batched matmul.
-ConvImpl = Literal["lax", "patches", "patches_conv"]
+ConvImpl = Literal["lax", "patches", "patches_conv", "mixed", "mixed_vjp"]
 # 'patches' is the default. One SAC update (batch 256, 32x32, filters 64) on a shared 2-core XLA:CPU:
 # 0.7x to 1.4x 'lax' for one seed (about 1x in most runs), 1.8x to 2.9x for two vmapped seeds, 40x
 # inside a rolled lax.scan; 'patches_conv' 0.2x (it takes the windows with a depthwise identity conv,
@@ -33,6 +33,7 @@ DEFAULT_CONV_IMPL: ConvImpl = "patches"
 # precision for; on a 2-core CPU it is no faster.
 ConvDtype = Literal["float32", "bfloat16"]
 CONV_DTYPES: tuple[ConvDtype, ...] = get_args(ConvDtype)
+CONV_IMPLS: tuple[ConvImpl, ...] = get_args(ConvImpl)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -99,6 +99,10 @@ def patches_by_conv(x: jax.Array, window: Sequence[int], strides: Sequence[int],
 
 
 PATCH_EXTRACTORS = {"patches": patches_by_slicing, "patches_conv": patches_by_conv}
+# The 'mixed' impls take windows only of layers with at most this many input channels (the pixels'):
+# on XLA:GPU a conv of 3 input channels runs in a slow generic cuDNN engine.
+PATCH_MAX_CHANNELS = 3
+LAX_DEEP_IMPLS = ("mixed", "mixed_vjp")
 
 
 def kernel_rows(kernel: jax.Array, impl: ConvImpl) -> jax.Array:
@@ -112,9 +116,46 @@ def patch_conv(
     x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, impl: ConvImpl, dtype: ConvDtype
 ) -> jax.Array:
     """A conv (HWIO kernel, no bias) as patch extraction and one matmul of `dtype` inputs, float32 out."""
-    patches = PATCH_EXTRACTORS[impl](x.astype(dtype), kernel.shape[:2], strides, padding)
+    patches = PATCH_EXTRACTORS.get(impl, patches_by_slicing)(x.astype(dtype), kernel.shape[:2], strides, padding)
     rows = kernel_rows(kernel, impl).astype(dtype)
     return jnp.einsum("...k,ko->...o", patches, rows, preferred_element_type=jnp.float32)
+
+
+def lax_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, dtype: ConvDtype) -> jax.Array:
+    """`nn.Conv`'s function (HWIO kernel, no bias) on `dtype` inputs, float32 out; any leading axes."""
+    flat = x.reshape((-1,) + x.shape[-3:]).astype(dtype)
+    y = lax.conv_general_dilated(
+        flat,
+        kernel.astype(dtype),
+        tuple(strides),
+        padding,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        preferred_element_type=jnp.float32,
+    )
+    return y.reshape(x.shape[:-3] + y.shape[1:])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def lax_conv_patch_kernel_grad(x, kernel, strides, padding, dtype):
+    """`lax_conv` whose kernel gradient is one matmul of the input's windows by the output's
+    cotangent: under `jax.vmap` over kernels, lax's own kernel gradient is a batch-grouped conv."""
+    return lax_conv(x, kernel, strides, padding, dtype)
+
+
+def _lax_conv_forward(x, kernel, strides, padding, dtype):
+    return lax_conv(x, kernel, strides, padding, dtype), (x, kernel)
+
+
+def _lax_conv_backward(strides, padding, dtype, residuals, cotangent):
+    x, kernel = residuals
+    _, input_pullback = jax.vjp(lambda x: lax_conv(x, kernel, strides, padding, dtype), x)
+    (input_grad,) = input_pullback(cotangent)
+    patches = patches_by_slicing(x.astype(dtype), kernel.shape[:2], strides, padding)
+    rows = jnp.einsum("...k,...o->ko", patches, cotangent.astype(dtype), preferred_element_type=jnp.float32)
+    return input_grad, rows.reshape(kernel.shape).astype(kernel.dtype)
+
+
+lax_conv_patch_kernel_grad.defvjp(_lax_conv_forward, _lax_conv_backward)
 
 
 def depth_to_space(x: jax.Array, factor: int = 2) -> jax.Array:
@@ -179,6 +220,9 @@ class PatchConv(nn.Module):
                 raise ValueError(f"PatchConv(transposed=True) takes one stride for both axes, got {self.strides}")
             return patch_conv_transpose(x, kernel, self.strides[0], self.impl, self.dtype) + bias
         padding = conv_same_padding(x.shape[-3:-1], self.kernel_size, self.strides)
+        if self.impl in LAX_DEEP_IMPLS and x.shape[-1] > PATCH_MAX_CHANNELS:
+            conv = lax_conv if self.impl == "mixed" else lax_conv_patch_kernel_grad
+            return conv(x, kernel, self.strides, padding, self.dtype) + bias
         return patch_conv(x, kernel, self.strides, padding, self.impl, self.dtype) + bias
 
 

@@ -17,7 +17,7 @@ from r3l_jax import rnd, sac, vae, vice
 from r3l_jax.config import Config, pixel_obs_spec, tiny
 from r3l_jax.networks import PatchConv, example_observation
 
-PATCH_IMPLS = ["patches", "patches_conv"]
+PATCH_IMPLS = ["patches", "patches_conv", "mixed", "mixed_vjp"]
 SIZES = (32, 16, 8, 7, 4)
 FLAX_LAYERS = {False: nn.Conv, True: nn.ConvTranspose}
 
@@ -94,7 +94,23 @@ def test_any_leading_batch_axes():
         np.testing.assert_allclose(layer.apply(params, x), want, rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("impl", ["lax"] + PATCH_IMPLS)
+@pytest.mark.parametrize("impl", ["mixed", "mixed_vjp"])
+def test_mixed_impls_vmapped_over_seeds_match_flax(impl):
+    """Windows for the pixel layer (3 channels), lax convs after it: the same outputs and gradients
+    as nn.Conv, each of 2 seeds with its own parameters."""
+    rng = np.random.default_rng(0)
+    for channels in (3, 8):
+        x = jnp.float32(rng.normal(size=(2, 2, 8, 8, channels)))  # [seeds, batch, H, W, C]
+        params = jax.vmap(lambda p: random_params(flax_layer(False, 2), x[0], rng))(jnp.arange(2))
+        cotangent = jnp.float32(rng.normal(size=(2, 2, 4, 4, 5)))
+        run = jax.jit(jax.vmap(output_and_gradients, in_axes=(0, 0, 0, None)), static_argnums=3)
+        want_out, want_grads = run(params, x, cotangent, flax_layer(False, 2))
+        out, grads = run(params, x, cotangent, patch_layers(False, 2)[impl])
+        np.testing.assert_allclose(out, want_out, rtol=0, atol=1e-5, err_msg=f"{channels} channels")
+        assert_trees_close(grads, want_grads, atol=1e-5)
+
+
+@pytest.mark.parametrize("impl", ["lax", "patches", "patches_conv"])
 def test_vmap_over_parameters_groups_convolutions_only_for_lax(impl):
     """The cause of the slow vmapped conv learners: a conv whose kernel is vmapped over 2 seeds
     becomes a conv of 2 groups. (patches_conv's window extraction is a depthwise conv: 3 groups, one
