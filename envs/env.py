@@ -95,6 +95,9 @@ class Env:
         )
         self.eval_starts = task.eval_starts
         self._kinematics_model = mjx.put_model(self.mj_model)
+        # One jitted function per env: its trace (MJX's kinematics, long to trace) is cached for every
+        # later call with the same shapes, inside any transformation.
+        self.geom_poses = jax.jit(self._geom_poses)
         self._render, self.renderer = None, None
         if config.image_size is not None:
             self.renderer = choose_renderer(config.renderer, config.image_size, config.supersample)
@@ -183,7 +186,7 @@ class Env:
             obs["pixels"] = self.render(phys.qpos)
         return State(physics=phys, obs=obs, reward=measures["true_reward"], metrics=metrics, info=info)
 
-    def geom_poses(self, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def _geom_poses(self, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
         """World positions (ngeom, 3) and orientations (ngeom, 3, 3) of every geom at `qpos`."""
         data = mjx.kinematics(self._kinematics_model, mjx.make_data(self._kinematics_model).replace(qpos=qpos))
         return data.geom_xpos, data.geom_xmat

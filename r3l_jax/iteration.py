@@ -176,7 +176,7 @@ def _prefixed(prefix: str, metrics: dict) -> dict:
 
 # Built programs are pure, so one process asking twice for the same one (a run resumed or extended
 # in place, the tests) gets the first, with its compiled executables.
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=16)
 def make_iteration(
     config: IterationConfig, num_seeds: int, memory_bytes: int | None = None, mesh: Mesh | None = None
 ) -> Iteration:

@@ -243,21 +243,24 @@ def test_c_engine_thread_pool_of_any_size_steps_any_batch(num_threads):
         np.testing.assert_array_equal(pooled, serial)
 
 
-@pytest.mark.parametrize("engine", ["c", "mjx"])
-def test_launched_steps_finish_as_whole_steps_in_any_order(engine):
+@pytest.mark.parametrize("engine, in_flight", [("c", 2), ("mjx", 1)])
+def test_launched_steps_finish_as_whole_steps_in_any_order(engine, in_flight):
+    """The C engine with two steps in flight, finished in reverse order. MJX, whose launch computes
+    the whole step, with one: each copy of its step in a program costs most of a minute of compile."""
     env = envs.load("valve", physics=engine, image_size=None)
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 2))
-    first, second = jnp.full((2, 9), -0.5), jnp.full((2, 9), 0.5)
+    actions = [jnp.full((2, 9), -0.5), jnp.full((2, 9), 0.5)][:in_flight]
 
-    def two_in_flight(states):
-        launched = [jax.vmap(env.launch_step)(states, action) for action in (first, second)]
+    def launched_then_finished(states):
+        launched = [jax.vmap(env.launch_step)(states, action) for action in actions]
         return [jax.vmap(env.finish_step)(one).physics.qpos for one in reversed(launched)][::-1]
 
-    in_flight = jax.jit(two_in_flight)(states)
-    whole = [jax.jit(jax.vmap(env.step))(states, action).physics.qpos for action in (first, second)]
-    for a, b in zip(in_flight, whole, strict=True):
+    step = jax.jit(jax.vmap(env.step))
+    whole = [step(states, action).physics.qpos for action in actions]
+    for a, b in zip(jax.jit(launched_then_finished)(states), whole, strict=True):
         np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(whole[0], whole[1])
+    assert not np.array_equal(whole[-1], states.physics.qpos)
+    assert in_flight == 1 or not np.array_equal(whole[0], whole[1])
 
 
 def test_auto_engine_follows_the_recorded_crossover():
