@@ -15,6 +15,12 @@ from typing import Literal, get_args
 # or by lax.conv_general_dilated_patches) and multiply the windows by the kernel in one matmul. Same
 # function, same parameters: a checkpoint of one loads into another. Under jax.vmap over seeds the
 # lax conv becomes a grouped convolution, slow on XLA:GPU; the matmul becomes a batched matmul.
+# 'mixed' takes windows for the pixel layer only (3 input channels, where cuDNN falls back to a slow
+# generic engine) and runs every deeper conv as a lax conv: under vmap a grouped conv, which cuDNN
+# runs as an implicit GEMM, with no window array written and read back; 'mixed_vjp' is the same
+# forward with the kernel gradient taken as one matmul of windows (lax's own is a batch-grouped
+# conv, the slow part of 'lax' learners under vmap). Both are measured against 'patches' by
+# `python -m benchmarks.update_throughput --conv-impls patches mixed mixed_vjp`.
 ConvImpl = Literal["lax", "patches", "patches_conv", "mixed", "mixed_vjp"]
 # 'patches' is the default. One SAC update (batch 256, 32x32, filters 64) on a shared 2-core XLA:CPU:
 # 0.7x to 1.4x 'lax' for one seed (about 1x in most runs), 1.8x to 2.9x for two vmapped seeds, 40x

@@ -6,7 +6,8 @@ All modules take batched inputs (leading axes first). Images are uint8 HxWx3 and
 Convs come in implementations of one function with one parameter layout (`Config.conv_impl`),
 computed in float32 or with bfloat16 inputs (`Config.conv_dtype`):
 'lax' is `nn.Conv` / `nn.ConvTranspose`; 'patches' and 'patches_conv' are `PatchConv`, a patch
-extraction without parameters followed by one matmul with the kernel. Under `jax.vmap` over
+extraction without parameters followed by one matmul with the kernel; 'mixed' and 'mixed_vjp' are
+`PatchConv` too, with windows for the pixel layer and lax convs after it. Under `jax.vmap` over
 parameters (one set per seed) the lax conv becomes a grouped convolution, which XLA:GPU runs slowly
 (its backward pass worse); the matmul becomes a batched matmul.
 """

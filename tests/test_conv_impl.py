@@ -101,7 +101,8 @@ def test_mixed_impls_vmapped_over_seeds_match_flax(impl):
     rng = np.random.default_rng(0)
     for channels in (3, 8):
         x = jnp.float32(rng.normal(size=(2, 2, 8, 8, channels)))  # [seeds, batch, H, W, C]
-        params = jax.vmap(lambda p: random_params(flax_layer(False, 2), x[0], rng))(jnp.arange(2))
+        per_seed = [random_params(flax_layer(False, 2), x[0], rng) for _ in range(2)]
+        params = jax.tree.map(lambda *leaves: jnp.stack(leaves), *per_seed)
         cotangent = jnp.float32(rng.normal(size=(2, 2, 4, 4, 5)))
         run = jax.jit(jax.vmap(output_and_gradients, in_axes=(0, 0, 0, None)), static_argnums=3)
         want_out, want_grads = run(params, x, cotangent, flax_layer(False, 2))

@@ -182,9 +182,10 @@ def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():
     rows = [row(1, "cycle", 30.0), row(1, "step", 20.0), row(10, "cycle", 8.0), row(10, "step", 4.0)]
     lines = summary_lines([*rows, row(10, "cycle", 5.0, overlap="off")])
     assert lines == [
-        "10 seed(s), patches float32 convs, cycle: the physics overlapped with the updates is 1.60x the physics before them",
+        "10 seed(s), patches float32 convs, cycle: the physics overlapped with the updates is 1.60x the physics "
+        "before them",
         "1 seed(s), patches float32, overlap on: one program is 1.50x the Python-driven loop",
         "10 seed(s), patches float32, overlap on: one program is 2.00x the Python-driven loop",
-        "10 seeds in one program, patches float32, overlap on: 4.00x the env steps/s of 10 Python-driven runs of one seed "
-        "each, run one after another (the authors' structure)",
+        "10 seeds in one program, patches float32, overlap on: 4.00x the env steps/s of 10 Python-driven runs of one "
+        "seed each, run one after another (the authors' structure)",
     ]
