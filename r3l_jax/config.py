@@ -20,7 +20,12 @@ from typing import Literal, get_args
 # runs as an implicit GEMM, with no window array written and read back; 'mixed_vjp' is the same
 # forward with the kernel gradient taken as one matmul of windows (lax's own is a batch-grouped
 # conv, the slow part of 'lax' learners under vmap). Both are measured against 'patches' by
-# `python -m benchmarks.update_throughput --conv-impls patches mixed mixed_vjp`.
+# `python -m benchmarks.update_throughput --conv-impls patches mixed mixed_vjp`. On a 2-core XLA:CPU
+# (--quick --seeds 2) the task policy's update ran at 1.4x and 1.5x 'patches' for one seed, 0.50x
+# and 0.66x for two vmapped seeds (benchmarks/results/update_throughput_mixed_cpu_2core.json);
+# on a GPU they are not measured yet. Why try them there: in one H100 profile of the lax VICE reward
+# (10 seeds), the two deeper layers took 116 us as implicit GEMMs and the pixel layer 499 us in the
+# generic engine (benchmarks/results/update_throughput_vice_reward_lax_h100.txt).
 ConvImpl = Literal["lax", "patches", "patches_conv", "mixed", "mixed_vjp"]
 # 'patches' is the default. One SAC update (batch 256, 32x32, filters 64) on a shared 2-core XLA:CPU:
 # 0.7x to 1.4x 'lax' for one seed (about 1x in most runs), 1.8x to 2.9x for two vmapped seeds, 40x
