@@ -99,11 +99,15 @@ def patches_by_conv(x: jax.Array, window: Sequence[int], strides: Sequence[int],
     return patches.reshape(x.shape[:-3] + patches.shape[1:])
 
 
-PATCH_EXTRACTORS = {"patches": patches_by_slicing, "patches_conv": patches_by_conv}
+PATCH_EXTRACTORS = {
+    "patches": patches_by_slicing,
+    "patches_conv": patches_by_conv,
+    "mixed": patches_by_slicing,
+    "mixed_vjp": patches_by_slicing,
+}
 # The 'mixed' impls take windows only of layers with at most this many input channels (the pixels'):
 # on XLA:GPU a conv of 3 input channels runs in a slow generic cuDNN engine.
 PATCH_MAX_CHANNELS = 3
-LAX_DEEP_IMPLS = ("mixed", "mixed_vjp")
 
 
 def kernel_rows(kernel: jax.Array, impl: ConvImpl) -> jax.Array:
@@ -117,7 +121,7 @@ def patch_conv(
     x: jax.Array, kernel: jax.Array, strides: Sequence[int], padding: Pads, impl: ConvImpl, dtype: ConvDtype
 ) -> jax.Array:
     """A conv (HWIO kernel, no bias) as patch extraction and one matmul of `dtype` inputs, float32 out."""
-    patches = PATCH_EXTRACTORS.get(impl, patches_by_slicing)(x.astype(dtype), kernel.shape[:2], strides, padding)
+    patches = PATCH_EXTRACTORS[impl](x.astype(dtype), kernel.shape[:2], strides, padding)
     rows = kernel_rows(kernel, impl).astype(dtype)
     return jnp.einsum("...k,ko->...o", patches, rows, preferred_element_type=jnp.float32)
 
@@ -157,6 +161,8 @@ def _lax_conv_backward(strides, padding, dtype, residuals, cotangent):
 
 
 lax_conv_patch_kernel_grad.defvjp(_lax_conv_forward, _lax_conv_backward)
+# What the 'mixed' impls run for layers of more than PATCH_MAX_CHANNELS input channels.
+DEEP_LAX_CONVS = {"mixed": lax_conv, "mixed_vjp": lax_conv_patch_kernel_grad}
 
 
 def depth_to_space(x: jax.Array, factor: int = 2) -> jax.Array:
@@ -221,9 +227,8 @@ class PatchConv(nn.Module):
                 raise ValueError(f"PatchConv(transposed=True) takes one stride for both axes, got {self.strides}")
             return patch_conv_transpose(x, kernel, self.strides[0], self.impl, self.dtype) + bias
         padding = conv_same_padding(x.shape[-3:-1], self.kernel_size, self.strides)
-        if self.impl in LAX_DEEP_IMPLS and x.shape[-1] > PATCH_MAX_CHANNELS:
-            conv = lax_conv if self.impl == "mixed" else lax_conv_patch_kernel_grad
-            return conv(x, kernel, self.strides, padding, self.dtype) + bias
+        if self.impl in DEEP_LAX_CONVS and x.shape[-1] > PATCH_MAX_CHANNELS:
+            return DEEP_LAX_CONVS[self.impl](x, kernel, self.strides, padding, self.dtype) + bias
         return patch_conv(x, kernel, self.strides, padding, self.impl, self.dtype) + bias
 
 
