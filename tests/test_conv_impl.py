@@ -168,7 +168,7 @@ def test_learners_have_the_same_parameters_and_outputs_in_each_impl(upsampling):
         assert_trees_close(outputs(config, params, obs), want, atol=1e-5)
 
 
-@pytest.mark.parametrize("impl", ["lax", "patches"])
+@pytest.mark.parametrize("impl", ["lax", "patches", "mixed_vjp"])
 def test_bfloat16_convs_keep_float32_parameters_outputs_and_gradients(impl):
     """`conv_dtype='bfloat16'` rounds only what the convs multiply: the parameters, the learners'
     outputs and their gradients stay float32 and near the float32 values. (Gradients are compared
