@@ -282,7 +282,7 @@ def main() -> None:
         "command": " ".join(["python -m experiments.learner_evidence", *sys.argv[1:]]),
         "device": jax.devices()[0].device_kind,
         "images": "tasks" if use_tasks else "synthetic",
-        **vars(args),
+        **{name: value for name, value in vars(args).items() if name != "out"},  # the command names it
     }
     key = jax.random.key(0)
     n = args.images_per_set
