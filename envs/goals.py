@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import operator
 from pathlib import Path
 
 import jax
@@ -103,9 +104,10 @@ HOLD_STEPS = 4  # each random claw command is held this many control steps
 DECISIONS = 25  # commands per rollout
 
 
-def _random_claw_rollouts(env: Env, key: jax.Array, starts: jax.Array) -> State:
-    """From each start, DECISIONS random claw commands held HOLD_STEPS steps each (the authors'
-    way of varying the fingers); returns the state after every command, (starts, DECISIONS, ...)."""
+def _random_claw_rollouts(env: Env):
+    """`rollouts(key, starts)`: from each start, DECISIONS random claw commands held HOLD_STEPS
+    steps each (the authors' way of varying the fingers); the state after every command,
+    (starts, DECISIONS, ...). Jitted once: later calls with as many starts compile nothing."""
 
     def rollout(key, start):
         key_reset, key_actions = jax.random.split(key)
@@ -117,8 +119,7 @@ def _random_claw_rollouts(env: Env, key: jax.Array, starts: jax.Array) -> State:
 
         return jax.lax.scan(decide, env.reset_to(key_reset, start), commands)[1]
 
-    keys = jax.random.split(key, starts.shape[0])
-    return jax.jit(jax.vmap(rollout))(keys, starts)
+    return jax.jit(lambda key, starts: jax.vmap(rollout)(jax.random.split(key, starts.shape[0]), starts))
 
 
 def _flatten(states: State, chosen: np.ndarray) -> State:
@@ -136,18 +137,23 @@ def goal_states(env: Env, key: jax.Array, n: int, goal: np.ndarray | None = None
     jitter = {"valve": 0.05, "beads": 0.01, "free_object": np.array([0.01, 0.01, 0.05])}[env.name]
     measure = jax.jit(jax.vmap(lambda qpos: env.task.measures_toward(qpos[dclaw.NUM_JOINTS :], goal)))
     rollouts = max(1, -(-2 * n // DECISIONS))
-    while True:
+    run = _random_claw_rollouts(env)
+    # Batches of one size, so the rollout compiles once however many it takes.
+    kept, kept_count = [], 0
+    batches = max(1, max_rollouts // rollouts)
+    for _ in range(batches):
         key, key_starts, key_rollouts, key_pick = jax.random.split(key, 4)
         noise = jax.random.uniform(key_starts, (rollouts, env.task.object_state_size), minval=-1, maxval=1)
-        states = _random_claw_rollouts(env, key_rollouts, goal + noise * jitter)
+        states = run(key_rollouts, goal + noise * jitter)
         measures = measure(states.physics.qpos.reshape(-1, states.physics.qpos.shape[-1]))
-        keep = np.asarray(_near_goal(env.task, measures, goal) & measures["success"])
-        if keep.sum() >= n:
-            return _flatten(states, np.asarray(jax.random.choice(key_pick, np.flatnonzero(keep), (n,), replace=False)))
-        if rollouts >= max_rollouts:
-            raise RuntimeError(f"{env.name}: only {keep.sum()} examples near goal {goal.tolist()} "
-                               f"in {rollouts * DECISIONS} states")
-        rollouts *= 2
+        keep = np.flatnonzero(np.asarray(_near_goal(env.task, measures, goal) & measures["success"]))
+        kept.append(_flatten(states, keep))
+        kept_count += keep.size
+        if kept_count >= n:
+            chosen = np.asarray(jax.random.choice(key_pick, kept_count, (n,), replace=False))
+            return jax.tree.map(operator.itemgetter(chosen), jax.tree.map(lambda *xs: jnp.concatenate(xs), *kept))
+    raise RuntimeError(f"{env.name}: only {kept_count} examples near goal {goal.tolist()} "
+                       f"in {batches * rollouts * DECISIONS} states")
 
 
 def random_states(env: Env, key: jax.Array, n: int, per_rollout: int = 1) -> State:
@@ -162,7 +168,7 @@ def random_states(env: Env, key: jax.Array, n: int, per_rollout: int = 1) -> Sta
     rollouts = -(-n // per_rollout)
     key_starts, key_rollouts, key_pick = jax.random.split(key, 3)
     starts = jax.vmap(env.task.sample_start)(jax.random.split(key_starts, rollouts))
-    states = _random_claw_rollouts(env, key_rollouts, starts)
+    states = _random_claw_rollouts(env)(key_rollouts, starts)
     pick = jax.vmap(lambda k: jax.random.permutation(k, DECISIONS)[:per_rollout])(jax.random.split(key_pick, rollouts))
     chosen = np.arange(rollouts)[:, None] * DECISIONS + np.asarray(pick)
     return _flatten(states, chosen.reshape(-1)[:n])

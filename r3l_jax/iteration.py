@@ -37,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -143,7 +143,10 @@ class GoalExamples:
     second: dict | None
 
 
-class Iteration(NamedTuple):
+# Compared and hashed by identity: `make_iteration` hands out one per build, and the evaluation
+# builders below cache their jitted programs on it.
+@dataclasses.dataclass(frozen=True, eq=False)
+class Iteration:
     """The built program. `init(key, vae_state)` and `cycle(states, goals)` take and return
     seed-batched states, each device of `mesh` holding its own seeds (`r3l_jax.sharding`); `cycle`
     donates its input."""
@@ -445,6 +448,7 @@ def _evaluation_env(iteration: Iteration, num_envs: int) -> envs.Env:
     return envs.load(config.task, physics=config.physics, num_envs=num_envs, image_size=iteration.env.config.image_size)
 
 
+@functools.lru_cache(maxsize=16)
 def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, jax.Array], dict]:
     """`evaluate(states, key) -> {"eval/measure", "eval/success"}`, each [seeds, starts]: the task
     policy's mean action for H steps from every evaluation start of the task (the authors' protocol:
@@ -467,6 +471,7 @@ def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, j
     return jax.jit(lambda states, key: per_seed(states.train, key))
 
 
+@functools.lru_cache(maxsize=16)
 def make_evaluation_trajectories(iteration: Iteration, start_indices: tuple[int, ...]) -> Callable:
     """`trajectories(train_state_of_one_seed, key) -> qpos [H + 1, len(start_indices), nq]`: the
     evaluation rollouts from the chosen starts, for videos."""

@@ -87,6 +87,11 @@ def test_every_method_runs_with_finite_metrics(name, examples):
     # One buffer D (Algorithm 1) holds every turn of both policies.
     assert np.all(np.asarray(state.train.forward.replay.num_segments) == (4 if two_policies else 2))
     assert not two_policies or state.train.perturb.replay is None
+    # An episodic method draws a fresh start before every task turn, so its episode counter is one
+    # cycle's steps after the second cycle; a reset-free env has counted both cycles.
+    episodic = methods.get(name).resets == "episodic"
+    steps = iteration.env_steps_per_cycle * (1 if episodic else 2)
+    assert np.all(np.asarray(state.env.info["steps"]) == steps)
 
 
 def test_each_program_compiles_once_and_both_cuts_agree(examples, caplog):
@@ -146,15 +151,6 @@ def test_overlapping_physics_and_updates_changes_no_number(examples):
             state, _ = iteration.cycle(state, goals)
         states.append(state)
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), *states))
-
-
-def test_episodic_methods_reset_before_every_task_turn(examples):
-    for name, steps_after_two_cycles in (("sac_state_true_resets", H), ("sac_state_true_reset_free", 2 * H)):
-        iteration, state, goals = start(small_config(name, program="cycle"), examples)
-        for _ in range(2):
-            state, _ = iteration.cycle(state, goals)
-        # A fresh draw starts every turn of an episodic method, so its episode counter is H after it.
-        assert np.all(np.asarray(state.env.info["steps"]) == steps_after_two_cycles), name
 
 
 def test_bad_iteration_settings_are_named():
