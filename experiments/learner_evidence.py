@@ -11,6 +11,7 @@
   `--vae-betas` trains one VAE per beta on the same images. Beside the pass test, two diagnostics
   say why a probe fails: a linear probe from the raw pixels (how linear the pose is in the image)
   and a k-nearest-neighbour probe from the latent (whether the latent holds the pose at all).
+  `--vae-encoder-head keypoints` trains the keypoint encoder instead of the authors' (`vae.KeypointTrunk`).
 
 Task images come from `envs.goals` (`make_goal_examples`, `make_random_state_images`); the probe's
 labels are the object's pose in each random state.
@@ -36,7 +37,7 @@ import numpy as np
 from experiments import point_mass
 from experiments.synthetic_images import clock_hand_images
 from r3l_jax import rnd, vae, vice
-from r3l_jax.config import CONV_DTYPES, Config, pixel_obs_spec
+from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS, Config, pixel_obs_spec
 
 GOAL_ANGLE_TOLERANCE = 0.15
 PROBE_TASKS = {"valve": ("angle",), "free_object": ("x", "y", "angle")}
@@ -261,6 +262,7 @@ def main() -> None:
     parser.add_argument("--vae-latent", type=int, default=16, help="the authors: 16 fixed valve, 32 free object")
     parser.add_argument("--vae-upsampling", choices=["transpose", "subpixel"], default="transpose")
     parser.add_argument("--vae-betas", type=positive_float, nargs="+", help="one VAE per beta (default: 0.5)")
+    parser.add_argument("--vae-encoder-head", choices=VAE_ENCODER_HEADS, default="flatten")
     parser.add_argument("--vae-likelihood", choices=["bernoulli", "gaussian"], default="bernoulli")
     parser.add_argument("--images-per-set", type=int, default=2000)
     parser.add_argument("--sac-iterations", type=int, default=100)
@@ -274,6 +276,7 @@ def main() -> None:
         learning_rate=args.vae_lr,
         latent_dim=args.vae_latent,
         upsampling=args.vae_upsampling,
+        encoder_head=args.vae_encoder_head,
         likelihood=args.vae_likelihood,
     )
     config = dataclasses.replace(config, vae=vae_config)

@@ -40,7 +40,7 @@ from experiments.profiles import (
 )
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
-from r3l_jax.config import CONV_DTYPES
+from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS
 from r3l_jax.run_log import MetricsWriter, Progress, show_messages
 
 CONFIG_FILE = "config.json"
@@ -307,6 +307,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--replay-capacity", type=int, help="override the profile's transitions per replay buffer")
     parser.add_argument("--checkpoint-every", type=int, help="override the profile's cycles between checkpoints")
     parser.add_argument("--conv-dtype", choices=CONV_DTYPES, help="what the convs multiply (default float32)")
+    parser.add_argument(
+        "--vae-encoder-head",
+        choices=VAE_ENCODER_HEADS,
+        help="the VAE encoder's output: 'flatten' (the authors', default) or 'keypoints' (soft-argmax positions)",
+    )
     add_common_arguments(parser)
     args = parser.parse_args(argv)
     check_common_arguments(parser, args)
@@ -332,10 +337,12 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     if args.env_steps is not None and args.eval_every is None:
         run_overrides["eval_every"] = evaluation_interval(args.env_steps)
     config = dataclasses.replace(config, **{k: v for k, v in run_overrides.items() if v is not None})
+    learner = config.iteration.learner
     if args.conv_dtype is not None:
-        learner = dataclasses.replace(config.iteration.learner, conv_dtype=args.conv_dtype)
-        config = dataclasses.replace(config, iteration=dataclasses.replace(config.iteration, learner=learner))
-    return config
+        learner = dataclasses.replace(learner, conv_dtype=args.conv_dtype)
+    if args.vae_encoder_head is not None:
+        learner = dataclasses.replace(learner, vae=dataclasses.replace(learner.vae, encoder_head=args.vae_encoder_head))
+    return dataclasses.replace(config, iteration=dataclasses.replace(config.iteration, learner=learner))
 
 
 def main(argv=None) -> int:

@@ -45,6 +45,8 @@ DEFAULT_CONV_IMPL: ConvImpl = "patches"
 ConvDtype = Literal["float32", "bfloat16"]
 CONV_DTYPES: tuple[ConvDtype, ...] = get_args(ConvDtype)
 CONV_IMPLS: tuple[ConvImpl, ...] = get_args(ConvImpl)
+VAEEncoderHead = Literal["flatten", "keypoints"]
+VAE_ENCODER_HEADS: tuple[VAEEncoderHead, ...] = get_args(VAEEncoderHead)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +157,11 @@ class VAEConfig:
     # channels, then depth-to-space (Shi et al. 2016); it can represent every 3x3 stride-2
     # transposed conv, and its gradient ran 16x faster on a 2-core XLA:CPU (3.6 s vs 0.22 s).
     upsampling: Literal["transpose", "subpixel"] = "transpose"
+    # 'flatten': the conv map flattened into the dense layer to (mean, log-variance), as the authors'.
+    # 'keypoints': convs after the first at stride 1, then each channel's soft-argmax position
+    # (vae.KeypointTrunk); only it gives the free object's yaw a linear code
+    # (experiments/results/vae_probe_free_object.md).
+    encoder_head: VAEEncoderHead = "flatten"
     latent_dim: int = 16
     beta: float = 0.5
     learning_rate: float = 1e-4

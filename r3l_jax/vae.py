@@ -26,7 +26,7 @@ from flax import struct
 
 from r3l_jax.config import Config, ConvSpec
 from r3l_jax.gradients import any_nonfinite, gradient_step
-from r3l_jax.networks import ConvTrunk, conv3x3, depth_to_space
+from r3l_jax.networks import ConvTrunk, conv3x3, depth_to_space, pixels_to_signed_unit
 from r3l_jax.vice import sigmoid_cross_entropy
 
 Params = Any
@@ -53,6 +53,36 @@ def upsampling_layer(features: int, mode: str, conv: ConvSpec) -> nn.Module:
     return SubpixelUpsample(features, conv)
 
 
+def spatial_soft_argmax(features: jax.Array) -> jax.Array:
+    """[..., H, W, C] -> [..., 2C]: per channel, the expected (x, y) in [-1, 1] under a softmax
+    over its map."""
+    height, width, channels = features.shape[-3:]
+    weights = jax.nn.softmax(features.reshape(features.shape[:-3] + (height * width, channels)), axis=-2)
+    ys, xs = jnp.meshgrid(jnp.linspace(-1.0, 1.0, height), jnp.linspace(-1.0, 1.0, width), indexing="ij")
+    grid = jnp.stack([xs.ravel(), ys.ravel()], axis=-1)
+    return jnp.einsum("...pc,pd->...cd", weights, grid).reshape(features.shape[:-3] + (2 * channels,))
+
+
+class KeypointTrunk(nn.Module):
+    """The deep spatial autoencoder's encoder (Finn et al. 2016): the convs of `ConvTrunk`, only the
+    first at stride 2, then each channel's spatial soft-argmax at half the image's resolution, with
+    a learned temperature. Where each channel fires becomes a feature, so the positions of the
+    object's parts, and the differences that give its yaw, are linear in the code."""
+
+    filters: tuple[int, ...]
+    conv: ConvSpec = ConvSpec()
+
+    @nn.compact
+    def __call__(self, pixels: jax.Array) -> jax.Array:
+        x = pixels_to_signed_unit(pixels)
+        for i, features in enumerate(self.filters):
+            x = conv3x3(features, 2 if i == 0 else 1, self.conv, name=f"Conv_{i}")(x)
+            if i < len(self.filters) - 1:
+                x = nn.leaky_relu(x)
+        log_temperature = self.param("log_temperature", nn.initializers.zeros_init(), ())
+        return spatial_soft_argmax(x * jnp.exp(-log_temperature))
+
+
 class VAE(nn.Module):
     """Conv encoder -> (mean, log-variance); dense + x2 upsampling layers -> per-pixel logits."""
 
@@ -61,10 +91,12 @@ class VAE(nn.Module):
     latent_dim: int
     image_shape: tuple[int, int, int]
     upsampling: str = "transpose"
+    encoder_head: str = "flatten"
     conv: ConvSpec = ConvSpec()
 
     def setup(self):
-        self.trunk = ConvTrunk(self.conv_filters, self.conv)
+        trunk = KeypointTrunk if self.encoder_head == "keypoints" else ConvTrunk
+        self.trunk = trunk(self.conv_filters, self.conv)
         self.to_moments = nn.Dense(2 * self.latent_dim)
         downsample = 2 ** len(self.deconv_filters)
         self.base_shape = (
@@ -111,7 +143,9 @@ def make_networks(config: Config) -> VAENetworks:
     shape = config.obs.image_shape
     if shape[0] % 2 ** len(vae.deconv_filters) or shape[1] % 2 ** len(vae.deconv_filters):
         raise ValueError(f"VAE needs image sides divisible by {2 ** len(vae.deconv_filters)}, got {shape}")
-    net = VAE(vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling, config.conv)
+    net = VAE(
+        vae.conv_filters, vae.deconv_filters, vae.latent_dim, shape, vae.upsampling, vae.encoder_head, config.conv
+    )
     return VAENetworks(net, optax.adam(vae.learning_rate))
 
 

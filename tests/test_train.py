@@ -131,6 +131,7 @@ def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole,
         (["--task", "valve", "--method", "nope", "--out", "x"], "invalid choice: 'nope'"),
         (["--task", "valve", "--method", "r3l", "--seeds", "0", "--out", "x"], "--seeds must be >= 1"),
         (["--task", "valve", "--method", "r3l", "--profile", "fast", "--out", "x"], "invalid choice: 'fast'"),
+        (["--task", "valve", "--method", "r3l", "--vae-encoder-head", "pool", "--out", "x"], "invalid choice: 'pool'"),
         (["--task", "valve", "--method", "reset_controller_vae", "--reset-goal", "3", "--out", "x"], "--reset-goal"),
     ],
 )
@@ -143,9 +144,11 @@ def test_bad_arguments_exit_with_one_message(argv, message, capsys):
 def test_overrides_reach_the_run_config():
     argv = ["--task", "valve", "--method", "r3l", "--out", "x", "--profile", "paper", "--replay-capacity", "1000"]
     argv += ["--checkpoint-every", "7", "--conv-dtype", "bfloat16", "--env-steps", "300"]
+    argv += ["--vae-encoder-head", "keypoints"]
     config = train.config_from_args(train.parse_args(argv))
     assert (config.iteration.replay_capacity, config.checkpoint_every, config.env_steps) == (1000, 7, 300)
     assert config.iteration.learner.conv_dtype == "bfloat16"
+    assert config.iteration.learner.vae.encoder_head == "keypoints"
     assert config.eval_every == 15  # 20 evaluations of the overridden length
     config = train.config_from_args(train.parse_args([*argv, "--eval-every", "100"]))
     assert (config.env_steps, config.eval_every) == (300, 100)

@@ -99,3 +99,18 @@ def test_depth_to_space_and_subpixel_decoder():
     assert logits.shape == (2, 16, 16, 3)
     # A conv to 4x the channels, not a transposed conv: the option used to be ignored.
     assert state.params["params"]["deconvs_0"]["Conv_0"]["kernel"].shape[-1] == 4 * config.vae.deconv_filters[0]
+
+
+def test_spatial_soft_argmax_and_keypoint_encoder():
+    # One channel peaked at row 0, column 3 (x = +1, y = -1); one at row 2, column 1 (x = -1/3, y = 1/3).
+    maps = jnp.full((1, 4, 4, 2), -50.0).at[0, 0, 3, 0].set(50.0).at[0, 2, 1, 1].set(50.0)
+    np.testing.assert_allclose(vae.spatial_soft_argmax(maps), [[1.0, -1.0, -1 / 3, 1 / 3]], atol=1e-6)
+    np.testing.assert_allclose(vae.spatial_soft_argmax(jnp.zeros((1, 3, 3, 1))), [[0.0, 0.0]], atol=1e-6)
+    config = dataclasses.replace(CONFIG, vae=dataclasses.replace(CONFIG.vae, encoder_head="keypoints"))
+    networks = vae.make_networks(config)
+    state = vae.init(networks, jax.random.key(0))
+    assert state.params["params"]["to_moments"]["kernel"].shape[0] == 2 * config.vae.conv_filters[-1]
+    pixels, _ = clock_hand_images(jax.random.key(1), 4, 16)
+    keypoints = networks.vae.apply(state.params, pixels, method=lambda module, x: module.trunk(x))
+    assert keypoints.shape == (4, 2 * config.vae.conv_filters[-1]) and jnp.all(jnp.abs(keypoints) <= 1.0)
+    assert vae.encode(networks, state.params, pixels).shape == (4, config.vae.latent_dim)
