@@ -83,6 +83,9 @@ class KeypointTrunk(nn.Module):
         return spatial_soft_argmax(x * jnp.exp(-log_temperature))
 
 
+ENCODER_TRUNKS = {"flatten": ConvTrunk, "keypoints": KeypointTrunk}  # VAEConfig.encoder_head
+
+
 class VAE(nn.Module):
     """Conv encoder -> (mean, log-variance); dense + x2 upsampling layers -> per-pixel logits."""
 
@@ -95,8 +98,7 @@ class VAE(nn.Module):
     conv: ConvSpec = ConvSpec()
 
     def setup(self):
-        trunk = KeypointTrunk if self.encoder_head == "keypoints" else ConvTrunk
-        self.trunk = trunk(self.conv_filters, self.conv)
+        self.trunk = ENCODER_TRUNKS[self.encoder_head](self.conv_filters, self.conv)
         self.to_moments = nn.Dense(2 * self.latent_dim)
         downsample = 2 ** len(self.deconv_filters)
         self.base_shape = (
@@ -141,6 +143,8 @@ def make_networks(config: Config) -> VAENetworks:
     if config.obs.image_key is None:
         raise ValueError("the VAE encodes images, but the config's ObsSpec has no image_key")
     shape = config.obs.image_shape
+    if vae.encoder_head not in ENCODER_TRUNKS:
+        raise ValueError(f"VAE encoder_head must be one of {sorted(ENCODER_TRUNKS)}, got {vae.encoder_head!r}")
     if shape[0] % 2 ** len(vae.deconv_filters) or shape[1] % 2 ** len(vae.deconv_filters):
         raise ValueError(f"VAE needs image sides divisible by {2 ** len(vae.deconv_filters)}, got {shape}")
     net = VAE(

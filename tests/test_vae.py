@@ -114,3 +114,6 @@ def test_spatial_soft_argmax_and_keypoint_encoder():
     keypoints = networks.vae.apply(state.params, pixels, method=lambda module, x: module.trunk(x))
     assert keypoints.shape == (4, 2 * config.vae.conv_filters[-1]) and jnp.all(jnp.abs(keypoints) <= 1.0)
     assert vae.encode(networks, state.params, pixels).shape == (4, config.vae.latent_dim)
+    typo = dataclasses.replace(CONFIG, vae=dataclasses.replace(CONFIG.vae, encoder_head="keypoint"))
+    with pytest.raises(ValueError, match="encoder_head must be one of"):
+        vae.make_networks(typo)
