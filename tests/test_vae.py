@@ -10,7 +10,7 @@ import pytest
 
 from experiments.synthetic_images import clock_hand_images
 from r3l_jax import vae
-from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
+from r3l_jax.config import VAE_ENCODER_HEADS, Config, latent_obs_spec, pixel_obs_spec, tiny
 
 CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
 JIT_OR_NOT = pytest.mark.parametrize("transform", [lambda f: f, jax.jit], ids=["eager", "jit"])
@@ -114,6 +114,7 @@ def test_spatial_soft_argmax_and_keypoint_encoder():
     keypoints = networks.vae.apply(state.params, pixels, method=lambda module, x: module.trunk(x))
     assert keypoints.shape == (4, 2 * config.vae.conv_filters[-1]) and jnp.all(jnp.abs(keypoints) <= 1.0)
     assert vae.encode(networks, state.params, pixels).shape == (4, config.vae.latent_dim)
+    assert set(vae.ENCODER_TRUNKS) == set(VAE_ENCODER_HEADS)  # the CLIs' choices are the trunks built
     typo = dataclasses.replace(CONFIG, vae=dataclasses.replace(CONFIG.vae, encoder_head="keypoint"))
     with pytest.raises(ValueError, match="encoder_head must be one of"):
         vae.make_networks(typo)
