@@ -42,6 +42,9 @@ SCHEDULE_FIELDS = ("env_steps", "eval_every", "checkpoint_every")
 # resumed run may change them, and a run directory written before one existed still resumes.
 SPEED_FIELDS = ("iteration.overlap_physics",)
 RESUMABLE_CHANGES = SCHEDULE_FIELDS + SPEED_FIELDS
+# Config keys added after runs were made, each with the value all those runs had: a run directory
+# written before the key existed resumes when this run has that value.
+ADDED_FIELDS = {"iteration.learner.vae.encoder_head": "flatten"}
 
 
 @dataclasses.dataclass(frozen=True)

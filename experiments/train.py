@@ -31,6 +31,7 @@ import envs
 from envs import goals as goal_data
 from envs.video import write_video
 from experiments.profiles import (
+    ADDED_FIELDS,
     EVALUATIONS_PER_RUN,
     PROFILES,
     RESUMABLE_CHANGES,
@@ -64,7 +65,7 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool) -> None:
         if not stored_path.exists():
             raise RunError(f"{run_dir} is not empty and has no {CONFIG_FILE}: not a run directory")
         stored = json.loads(stored_path.read_text())
-        differences = checkpoint.config_differences(stored, wanted, ignore=RESUMABLE_CHANGES)
+        differences = checkpoint.config_differences(stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
         done = checkpoint.latest_step(run_dir) or 0
@@ -213,7 +214,7 @@ def train(
             jax.eval_shape(lambda keys: iteration.init(keys, stacked(fresh_vae())), seed_keys), mesh
         )
         try:
-            states, start = checkpoint.restore(run_dir, like, wanted, ignore=RESUMABLE_CHANGES)
+            states, start = checkpoint.restore(run_dir, like, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
         except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
             raise RunError(str(error)) from error
 

@@ -23,6 +23,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -232,10 +233,13 @@ def _show(value) -> str:
     return "<absent>" if value is _ABSENT else json.dumps(value)
 
 
-def config_differences(stored: dict, current: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+def config_differences(
+    stored: dict, current: dict, ignore: tuple[str, ...] = (), added: Mapping[str, Any] | None = None
+) -> list[str]:
     """'dotted.key: checkpoint A, this run B' for every key whose value differs (nested dicts
-    flattened), but the dotted keys in `ignore`."""
-    a = _flatten_dict(stored)
+    flattened), but the dotted keys in `ignore`. A dotted key of `added` that `stored` lacks reads
+    as its value there: the value every run had before the key existed."""
+    a = {**(added or {}), **_flatten_dict(stored)}
     b = _flatten_dict(json.loads(json.dumps(current)))
     return [
         f"{k}: checkpoint {_show(a.get(k, _ABSENT))}, this run {_show(b.get(k, _ABSENT))}"
@@ -306,19 +310,27 @@ def _fits(array, target: jax.ShapeDtypeStruct) -> bool:
     return array is not None and (array.shape, array.dtype) == (target.shape, target.dtype)
 
 
-def restore(run_dir, like, config: dict, step: int | None = None, ignore: tuple[str, ...] = ()):
+def restore(
+    run_dir,
+    like,
+    config: dict,
+    step: int | None = None,
+    ignore: tuple[str, ...] = (),
+    added: Mapping[str, Any] | None = None,
+):
     """Read a checkpoint (the newest when `step` is None) into the structure of `like`; returns (state, step).
 
     `like` is a state of the right structure, shapes and dtypes: a fresh one, or `jax.eval_shape` of
     its builder. Raises CheckpointMismatch when the stored config differs from `config`,
     CheckpointError when the checkpoint is unreadable or its tree, shapes or dtypes differ from `like`,
-    and FileNotFoundError when there is no such checkpoint. Config keys in `ignore` may differ.
+    and FileNotFoundError when there is no such checkpoint. Config keys in `ignore` may differ; the
+    stored config may lack those of `added` (see `config_differences`).
     """
     step_dir, step = _step_dir(run_dir, step)
     if not _is_complete(step_dir):
         missing = [n for n in (CONFIG_FILE, MANIFEST_FILE) if not (step_dir / n).is_file()]
         raise CheckpointError(f"checkpoint {step_dir} is incomplete: missing {', '.join(missing)}")
-    differences = config_differences(_read_json(step_dir / CONFIG_FILE, step_dir), config, ignore)
+    differences = config_differences(_read_json(step_dir / CONFIG_FILE, step_dir), config, ignore, added)
     if differences:
         raise CheckpointMismatch(f"checkpoint {step_dir} was written with another config: " + "; ".join(differences))
 

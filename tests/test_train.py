@@ -2,6 +2,7 @@
 uninterrupted one; mismatched, damaged and existing run directories are refused; bad input exits
 with one clear message."""
 
+import functools
 import json
 import os
 import signal
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from experiments import train
+from experiments.profiles import ADDED_FIELDS
 from r3l_jax import checkpoint
 
 ARGS = [
@@ -104,19 +106,24 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys
     assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
 
 
-def forget_overlap_physics(run_dir: Path) -> None:
-    """Make `run_dir` look written before `iteration.overlap_physics` existed."""
+def forget_later_fields(run_dir: Path) -> None:
+    """Make `run_dir` look written before `iteration.overlap_physics` and the `ADDED_FIELDS` existed."""
     for path in [run_dir / train.CONFIG_FILE, *(run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG_FILE}")]:
         stored = json.loads(path.read_text())
-        del stored["iteration"]["overlap_physics"]
+        for dotted in ("iteration.overlap_physics", *ADDED_FIELDS):
+            *parents, name = dotted.split(".")
+            functools.reduce(dict.__getitem__, parents, stored).pop(name)
         path.write_text(json.dumps(stored))
 
 
 def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole, tmp_path):
     extended = tmp_path / "extended"
     assert train.main([*ARGS, "--out", str(extended), "--env-steps", "20"]) == 0
-    forget_overlap_physics(extended)  # a speed setting: its absence must not block the resume
-    assert train.main([*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]) == 0
+    forget_later_fields(extended)  # their absence must not block the resume
+    resume = [*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]
+    # An absent added field reads as the value runs had before it: any other value is refused.
+    assert train.main([*resume, "--vae-encoder-head", "keypoints"]) == 1
+    assert train.main(resume) == 0
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
         np.testing.assert_array_equal(a, b)
     assert json.loads((extended / train.SUMMARY_FILE).read_text())["env_steps"] == 40
