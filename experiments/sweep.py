@@ -5,6 +5,7 @@
     python -m experiments.sweep --tasks valve --profile cpu --out runs/valve_cpu
     python -m experiments.sweep ... --resume                    # skip finished runs, resume interrupted ones
     python -m experiments.sweep ... --resume --env-steps 400000 # and extend finished runs to 400 K steps
+    python -m experiments.sweep ... --set iteration.turn_length=100  # any config field, in every run
 
 Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); `<out>/sweep.json` records the
 sweep's arguments, so a directory holding another sweep is refused. `--env-steps` (default: each
@@ -80,34 +81,30 @@ def finished_summary(run_dir: Path, env_steps: int) -> dict | None:
     return summary if done >= env_steps else None
 
 
+def run_arguments(args: argparse.Namespace, profile: str, task: str, method: str, run_dir: Path) -> list[str]:
+    """The `experiments.train` command line of one run of the sweep."""
+    argv = ["--task", task, "--method", method, "--seeds", str(args.seeds), "--out", str(run_dir)]
+    argv += ["--profile", profile, "--seed", str(args.seed)]
+    argv += ["--no-progress"] if args.no_progress else []
+    argv += [] if args.env_steps is None else ["--env-steps", str(args.env_steps)]
+    return argv + [word for setting in args.set for word in ("--set", setting)]
+
+
 def run_sweep(args: argparse.Namespace) -> list[dict]:
     out = Path(args.out)
     profile = train.resolve_profile(args.profile)
     runs = planned_runs(args.tasks, args.methods, args.figures)
+    configs = [  # every run's config first, so that a bad --set writes nothing
+        train.config_from_args(train.parse_args(run_arguments(args, profile, task, method, out / task / method)))
+        for task, method in runs
+    ]
     record = {"seeds": args.seeds, "profile": profile, "runs": [list(r) for r in runs], "seed": args.seed}
+    if args.set:  # absent otherwise, so that sweeps made before --set existed still resume
+        record["set"] = args.set
     check_sweep_dir(out, record, args.resume)
     summaries, start = [], time.perf_counter()
-    for index, (task, method) in enumerate(runs):
+    for index, ((task, method), config) in enumerate(zip(runs, configs)):
         run_dir = out / task / method
-        run_args = train.parse_args(
-            [
-                "--task",
-                task,
-                "--method",
-                method,
-                "--seeds",
-                str(args.seeds),
-                "--out",
-                str(run_dir),
-                "--profile",
-                profile,
-                "--seed",
-                str(args.seed),
-            ]
-            + (["--no-progress"] if args.no_progress else [])
-            + ([] if args.env_steps is None else ["--env-steps", str(args.env_steps)])
-        )
-        config = train.config_from_args(run_args)
         finished = finished_summary(run_dir, config.env_steps)
         if finished is not None:
             print(f"[{index + 1}/{len(runs)}] {task} {method}: done already", flush=True)

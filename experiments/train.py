@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import logging
 import sys
@@ -30,6 +29,7 @@ import numpy as np
 import envs
 from envs import goals as goal_data
 from envs.video import write_video
+from experiments import overrides
 from experiments.profiles import (
     ADDED_FIELDS,
     EVALUATIONS_PER_RUN,
@@ -278,6 +278,14 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs of the final policy (0: none)")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any field of the run config by its dotted key in config.json (repeatable), "
+        "e.g. iteration.turn_length=100 or iteration.learner.sac.hidden=256,256",
+    )
 
 
 def check_common_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -329,21 +337,31 @@ def resolve_profile(profile: str) -> str:
     return "cpu" if jax.default_backend() == "cpu" else "paper"
 
 
+# The flags that set one field of the run config each, by the field's dotted key.
+FLAG_KEYS = {
+    "env_steps": "env_steps",
+    "eval_every": "eval_every",
+    "checkpoint_every": "checkpoint_every",
+    "seed": "seed",
+    "num_envs": "iteration.num_envs",
+    "program": "iteration.program",
+    "reset_goal": "iteration.reset_goal",
+    "replay_capacity": "iteration.replay_capacity",
+    "conv_dtype": "iteration.learner.conv_dtype",
+    "vae_encoder_head": "iteration.learner.vae.encoder_head",
+}
+
+
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    names = ("num_envs", "program", "reset_goal", "replay_capacity")
-    overrides = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
-    config = make_run_config(resolve_profile(args.profile), args.task, args.method, **overrides)
-    config = dataclasses.replace(config, seed=args.seed)
-    run_overrides = {name: getattr(args, name) for name in ("env_steps", "eval_every", "checkpoint_every")}
-    if args.env_steps is not None and args.eval_every is None:
-        run_overrides["eval_every"] = evaluation_interval(args.env_steps)
-    config = dataclasses.replace(config, **{k: v for k, v in run_overrides.items() if v is not None})
-    learner = config.iteration.learner
-    if args.conv_dtype is not None:
-        learner = dataclasses.replace(learner, conv_dtype=args.conv_dtype)
-    if args.vae_encoder_head is not None:
-        learner = dataclasses.replace(learner, vae=dataclasses.replace(learner.vae, encoder_head=args.vae_encoder_head))
-    return dataclasses.replace(config, iteration=dataclasses.replace(config.iteration, learner=learner))
+    config = make_run_config(resolve_profile(args.profile), args.task, args.method)
+    fixed = {key: f"use --{name.replace('_', '-')}" for name, key in FLAG_KEYS.items()}
+    fixed |= {"iteration.task": "use --task", "iteration.method": "use --method"}
+    fixed["iteration.learner.action_dim"] = "the claw's 9 joints set it"
+    values = overrides.parse_settings(config, args.set, fixed)
+    values |= {key: getattr(args, name) for name, key in FLAG_KEYS.items() if getattr(args, name) is not None}
+    if "env_steps" in values and "eval_every" not in values:
+        values["eval_every"] = evaluation_interval(values["env_steps"])
+    return overrides.with_values(config, values)
 
 
 def main(argv=None) -> int:

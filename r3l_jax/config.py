@@ -48,6 +48,25 @@ CONV_IMPLS: tuple[ConvImpl, ...] = get_args(ConvImpl)
 VAEEncoderHead = Literal["flatten", "keypoints"]
 VAE_ENCODER_HEADS: tuple[VAEEncoderHead, ...] = get_args(VAEEncoderHead)
 
+_RULES = {
+    "> 0": lambda v: v > 0,
+    ">= 0": lambda v: v >= 0,
+    "in (0, 1]": lambda v: 0 < v <= 1,
+    "in [0, 1]": lambda v: 0 <= v <= 1,
+    "in [0, 1)": lambda v: 0 <= v < 1,
+}
+
+
+def _check(config, rule: str, *names: str) -> None:
+    """ValueError naming the first of the fields `names` (a tuple field: any of its items) that
+    breaks `rule`, a key of `_RULES`: a setting no learner can run with stops before anything runs."""
+    for name in names:
+        value = getattr(config, name)
+        items = value if isinstance(value, tuple) else (value,)
+        if not all(_RULES[rule](v) for v in items):
+            each = " (each)" if isinstance(value, tuple) else ""
+            raise ValueError(f"{type(config).__name__}.{name} must be {rule}{each}, got {value}")
+
 
 @dataclasses.dataclass(frozen=True)
 class ConvSpec:
@@ -111,6 +130,15 @@ class SACConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
 
+    def __post_init__(self):
+        _check(self, "> 0", "conv_filters", "hidden", "num_critics", "learning_rate", "batch_size", "initial_alpha")
+        _check(self, "in [0, 1]", "discount")
+        _check(self, "in (0, 1]", "tau")
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError(
+                f"SACConfig.log_std_min must be < log_std_max, got {self.log_std_min} >= {self.log_std_max}"
+            )
+
 
 @dataclasses.dataclass(frozen=True)
 class VICEConfig:
@@ -125,6 +153,9 @@ class VICEConfig:
     # authors' code assigned the mixed images to a misspelled variable, so only the labels were
     # mixed: 'labels_only' reproduces that. 'none' turns mixup off.
     mixup: Literal["images_and_labels", "labels_only", "none"] = "images_and_labels"
+
+    def __post_init__(self):
+        _check(self, "> 0", "conv_filters", "hidden", "learning_rate", "batch_size", "steps_per_epoch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +177,10 @@ class RNDConfig:
     # reward is clipped to [0, reward_clip].
     normalization: Literal["paper", "authors"] = "paper"
     reward_clip: float = 1000.0
+
+    def __post_init__(self):
+        positive = ("conv_filters", "hidden", "embedding_dim", "learning_rate", "batch_size", "target_init_std")
+        _check(self, "> 0", *positive, "reward_clip")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +206,11 @@ class VAEConfig:
     likelihood: Literal["bernoulli", "gaussian"] = "bernoulli"
     gaussian_std: float = 0.1
 
+    def __post_init__(self):
+        positive = ("conv_filters", "deconv_filters", "latent_dim", "learning_rate", "batch_size", "gaussian_std")
+        _check(self, "> 0", *positive)
+        _check(self, ">= 0", "beta")
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -192,6 +232,10 @@ class Config:
     # Of SAC's encoder, the VICE classifier, RND's networks and the VAE (see `ConvImpl`).
     conv_impl: ConvImpl = DEFAULT_CONV_IMPL
     conv_dtype: ConvDtype = "float32"
+
+    def __post_init__(self):
+        _check(self, "> 0", "action_dim", "reward_scale_floor")
+        _check(self, "in [0, 1)", "reward_scale_coefficient")
 
     @property
     def conv(self) -> ConvSpec:

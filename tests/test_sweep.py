@@ -4,12 +4,14 @@ refused untouched."""
 
 import json
 
+import numpy as np
+
 from experiments import sweep
 
 METHODS = ("sac_state_vice_reset_free", "sac_state_true_resets")
 
 
-def args(out, *extra, seeds=2):
+def args(out, *extra, seeds=2, settings=("goal_examples=6",)):
     return [
         "--seeds",
         str(seeds),
@@ -24,6 +26,7 @@ def args(out, *extra, seeds=2):
         "1",
         "--out",
         str(out),
+        *(word for setting in settings for word in ("--set", setting)),
         *extra,
     ]
 
@@ -34,7 +37,8 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
     for method in METHODS:
         for name in ("config.json", "metrics.jsonl", "metrics.csv", "summary.json", "checkpoints"):
             assert (out / "valve" / method / name).exists(), (method, name)
-    assert (out / "valve" / METHODS[0] / "goal_examples.npz").exists()
+    with np.load(out / "valve" / METHODS[0] / "goal_examples.npz") as examples:
+        assert len(examples["pixels"]) == 6  # the sweep's --set reached its runs
     assert (out / "valve" / METHODS[0] / "videos" / "eval_start_0.gif").exists()
     # Both methods are Fig. 4 cells, and the reset-free one also gives Fig. 5.
     for name in ("summary.md", "figures/fig4_valve.png", "figures/fig4_valve.md", "figures/fig5_valve.png"):
@@ -50,6 +54,8 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
     assert "pass --resume" in capsys.readouterr().err
     assert sweep.main(args(out, "--resume", seeds=3)) == 1
     assert "holds another sweep (differs in seeds)" in capsys.readouterr().err
+    assert sweep.main(args(out, "--resume", settings=())) == 1
+    assert "holds another sweep (differs in set)" in capsys.readouterr().err
     assert stamps == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
 
     assert sweep.main(args(out, "--resume", "--env-steps", "40")) == 0

@@ -93,6 +93,8 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys
     before = final_state(broken)
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--replay-capacity", "999", "--resume"]) == 1
     assert "iteration.replay_capacity: checkpoint" in capsys.readouterr().err
+    assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--set", "vae_steps=4", "--resume"]) == 1
+    assert "vae_steps: checkpoint 3, this run 4" in capsys.readouterr().err
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "20", "--resume"]) == 1
     assert "has run 40 env steps already, more than --env-steps 20" in capsys.readouterr().err
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40"]) == 1
@@ -163,6 +165,52 @@ def test_overrides_reach_the_run_config():
         bad = train.parse_args(["--task", "valve", "--method", "r3l", "--out", "x", flag, "0"])
         with pytest.raises(ValueError, match=f"{flag[2:].replace('-', '_')} must be >= 1"):
             train.config_from_args(bad)
+
+
+def test_settings_reach_the_run_config_by_their_declared_types():
+    argv = ["--task", "valve", "--method", "r3l", "--out", "x", "--profile", "paper"]
+    settings = {
+        "iteration.turn_length": ("100", 100),
+        "iteration.learner.sac.hidden": ("256,128", (256, 128)),
+        "iteration.learner.sac.learning_rate": ("1e-4", 1e-4),
+        "iteration.learner.sac.target_entropy": ("none", None),
+        "iteration.learner.vice.mixup": ("labels_only", "labels_only"),
+        "iteration.shared_replay": ("False", False),
+        "vae_steps": ("1e4", 10_000),
+    }
+    for key, (text, _) in settings.items():
+        argv += ["--set", f"{key}={text}"]
+    stored = checkpoint.config_to_dict(train.config_from_args(train.parse_args(argv)))
+    for key, (_, value) in settings.items():
+        got = functools.reduce(dict.__getitem__, key.split("."), stored)
+        assert got == (list(value) if isinstance(value, tuple) else value), key
+    assert stored["iteration"]["learner"]["sac"]["batch_size"] == 256  # the rest stays the profile's
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("iteration.learner.sac.lr=1", "did you mean iteration.learner.sac.tau?"),
+        ("iteration.learner.rnd.hiden=8", "the settings of iteration.learner.rnd: conv_filters, hidden,"),
+        ("iteration.learner=1", "a group of settings; set one of them: action_dim, sac.*"),
+        ("iteration.learner.sac.obs=none", "what a network observes"),
+        ("iteration.replay_capacity=10", "use --replay-capacity"),
+        ("iteration.turn_length=1.5", "must be a whole number"),
+        ("iteration.turn_length=0", "turn_length must be >= 1"),
+        ("iteration.learner.sac.batch_size=0", "SACConfig.batch_size must be > 0, got 0"),
+        ("iteration.learner.rnd.hidden=512,0", "RNDConfig.hidden must be > 0 (each), got (512, 0)"),
+        ("iteration.learner.sac.tau=0", "SACConfig.tau must be in (0, 1]"),
+        ("iteration.learner.vice.mixup=both", "must be one of images_and_labels, labels_only, none"),
+        ("iteration.shared_replay=maybe", "must be true or false"),
+        ("iteration.turn_length", "--set takes KEY=VALUE"),
+    ],
+)
+def test_bad_settings_exit_with_one_message_and_write_nothing(setting, message, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert train.main(["--task", "valve", "--method", "r3l", "--out", str(out), "--set", setting]) == 1
+    err = capsys.readouterr().err
+    assert message in err and err.count("error:") == 1 and "Traceback" not in err
+    assert not out.exists()
 
 
 def test_goal_images_for_a_state_method_are_refused(tmp_path):
