@@ -162,3 +162,28 @@ def with_values(config: Any, values: dict[str, Any]) -> Any:
             nested.setdefault(head, {})[rest] = value
     changes = direct | {head: with_values(getattr(config, head), inner) for head, inner in nested.items()}
     return dataclasses.replace(config, **changes) if changes else config
+
+
+def from_json(hint: Any, value: Any, where: str) -> Any:
+    """The config of type `hint` that `checkpoint.config_to_dict` wrote as `value` (lists back to
+    tuples, dicts back to dataclasses); a key the dict lacks takes the dataclass default."""
+    hint, may_be_none = _optional_part(hint)
+    if value is None:
+        if may_be_none:
+            return None
+        raise SettingError(f"{where} is null, which it may not be")
+    if dataclasses.is_dataclass(hint):
+        field_types = _field_types(hint)
+        unknown = sorted(set(value) - set(field_types))
+        if unknown:
+            raise SettingError(f"{where} has keys this version does not know: {', '.join(unknown)}")
+        return hint(**{name: from_json(field_types[name], item, f"{where}.{name}") for name, item in value.items()})
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        elements = [args[0]] * len(value) if args[-1] is Ellipsis else args
+        if len(elements) != len(value):
+            raise SettingError(f"{where} has {len(value)} items, not {len(elements)}")
+        return tuple(
+            from_json(element, item, f"{where}[{i}]") for i, (element, item) in enumerate(zip(elements, value))
+        )
+    return float(value) if hint is float else value

@@ -136,6 +136,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--env-steps", type=int, help="env steps per seed of every run (default: the profile's)")
     train.add_common_arguments(parser)
+    parser.set_defaults(seed=0)
     args = parser.parse_args(argv)
     train.check_common_arguments(parser, args)
     if args.env_steps is not None and args.env_steps < 1:

@@ -2,6 +2,7 @@
 
     python -m experiments.train --task valve --method r3l --seeds 10 --out runs/x
     python -m experiments.train ... --resume                 # continue an interrupted run
+    python -m experiments.train --out runs/x --resume        # the same, with the rest read from its config.json
     python -m experiments.train ... --goal-images photos/    # your own goal photos for VICE
 
 The run directory holds `config.json` (the resolved config), the cached goal examples and VAE
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import logging
 import sys
@@ -275,7 +277,7 @@ def train(
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """The options a single run and a sweep share (besides --seeds, whose default differs)."""
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, help="the run's first key (default 0)")
     parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs of the final policy (0: none)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
@@ -289,7 +291,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def check_common_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    if args.seeds < 1:
+    if args.seeds is not None and args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.videos < 0:
         parser.error(f"--videos must be >= 0, got {args.videos}")
@@ -297,12 +299,16 @@ def check_common_arguments(parser: argparse.ArgumentParser, args: argparse.Names
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", required=True, choices=list(envs.TASKS))
-    parser.add_argument("--method", required=True, choices=list(methods.METHODS))
-    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--task", choices=list(envs.TASKS))
+    parser.add_argument("--method", choices=list(methods.METHODS))
+    parser.add_argument("--seeds", type=int, help="seeds vmapped in one program (default 1)")
     parser.add_argument("--out", required=True, help="run directory (refused if it holds a run, unless --resume)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    parser.add_argument("--profile", default="auto", choices=("auto",) + PROFILES)
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last checkpoint; without --task and --method, as its config.json says",
+    )
+    parser.add_argument("--profile", choices=("auto",) + PROFILES, help="default: auto")
     parser.add_argument("--goal-images", help="a folder of your own goal photos (PNG/JPEG) for the task's classifier")
     parser.add_argument("--env-steps", type=int, help="override the profile's env steps per seed")
     parser.add_argument(
@@ -324,15 +330,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     add_common_arguments(parser)
     args = parser.parse_args(argv)
     check_common_arguments(parser, args)
-    if args.reset_goal is not None:
+    if (args.task is None) != (args.method is None) or (args.task is None and not args.resume):
+        parser.error("--task and --method are required, but with --resume, which can read them from --out")
+    if args.task is None and args.profile is not None:
+        parser.error("--profile builds a new config; a run resumed from its config.json keeps its own")
+    if args.reset_goal is not None and args.task is not None:
         count = len(envs.TASKS[args.task].reset_goals)
         if not 0 <= args.reset_goal < count:
             parser.error(f"--reset-goal must be in [0, {count - 1}] for {args.task}, got {args.reset_goal}")
     return args
 
 
-def resolve_profile(profile: str) -> str:
-    if profile != "auto":
+def resolve_profile(profile: str | None) -> str:
+    if profile not in (None, "auto"):
         return profile
     return "cpu" if jax.default_backend() == "cpu" else "paper"
 
@@ -352,16 +362,50 @@ FLAG_KEYS = {
 }
 
 
-def config_from_args(args: argparse.Namespace) -> RunConfig:
-    config = make_run_config(resolve_profile(args.profile), args.task, args.method)
+def _settings(config: RunConfig, args: argparse.Namespace) -> dict:
+    """{dotted key: value} of every flag given and every --set."""
     fixed = {key: f"use --{name.replace('_', '-')}" for name, key in FLAG_KEYS.items()}
     fixed |= {"iteration.task": "use --task", "iteration.method": "use --method"}
     fixed["iteration.learner.action_dim"] = "the claw's 9 joints set it"
     values = overrides.parse_settings(config, args.set, fixed)
-    values |= {key: getattr(args, name) for name, key in FLAG_KEYS.items() if getattr(args, name) is not None}
+    return values | {key: getattr(args, name) for name, key in FLAG_KEYS.items() if getattr(args, name) is not None}
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The profile's config for --task and --method, with the flags and --set applied."""
+    config = make_run_config(resolve_profile(args.profile), args.task, args.method)
+    values = _settings(config, args)
     if "env_steps" in values and "eval_every" not in values:
         values["eval_every"] = evaluation_interval(values["env_steps"])
     return overrides.with_values(config, values)
+
+
+def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
+    """The config and seed count in a run directory's config.json; a key added since it was
+    written reads as `ADDED_FIELDS` says, any other absent key as its default."""
+    path = run_dir / CONFIG_FILE
+    try:
+        stored = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunError(
+            f"{run_dir} holds no {CONFIG_FILE}: no run to resume (give --task and --method to start one)"
+        ) from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise RunError(f"{path} is unreadable: {error}") from error
+    for dotted, value in ADDED_FIELDS.items():
+        *parents, name = dotted.split(".")
+        functools.reduce(lambda group, key: group.setdefault(key, {}), parents, stored).setdefault(name, value)
+    seeds = stored.pop("seeds")
+    return overrides.from_json(RunConfig, stored, str(path)), seeds
+
+
+def run_from_args(args: argparse.Namespace) -> tuple[RunConfig, int]:
+    """(config, seeds): from the profile, or, resuming without --task and --method, from the run's
+    config.json; the flags and --set given apply on top (and a resume refuses what it cannot change)."""
+    if args.task is not None:
+        return config_from_args(args), 1 if args.seeds is None else args.seeds
+    config, seeds = stored_run(Path(args.out))
+    return overrides.with_values(config, _settings(config, args)), seeds if args.seeds is None else args.seeds
 
 
 def main(argv=None) -> int:
@@ -369,10 +413,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     sharding.initialize_distributed()
     try:
-        config = config_from_args(args)
-        summary = train(
-            config, args.seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress, args.videos
-        )
+        config, seeds = run_from_args(args)
+        summary = train(config, seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress, args.videos)
     except (RunError, ValueError, goal_data.GoalImageError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -55,7 +55,7 @@ def checkpoint_arrays(run_dir: Path) -> list[np.ndarray]:
         lambda k: iteration.init(k, jax.tree.map(lambda x: jax.numpy.stack([x, x]), one_vae)),
         jax.random.split(jax.random.key(0), 2),
     )
-    state, _ = checkpoint.restore(run_dir, like, wanted)
+    state, _ = checkpoint.restore(run_dir, like, wanted, ignore=train.RESUMABLE_CHANGES)
     return [
         np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
         for x in jax.tree.leaves(state)
@@ -125,7 +125,8 @@ def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole,
     resume = [*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]
     # An absent added field reads as the value runs had before it: any other value is refused.
     assert train.main([*resume, "--vae-encoder-head", "keypoints"]) == 1
-    assert train.main(resume) == 0
+    # Given only --out, a resume reads the rest from the run's config.json.
+    assert train.main(["--out", str(extended), "--env-steps", "40", "--resume", "--no-progress", "--videos", "0"]) == 0
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
         np.testing.assert_array_equal(a, b)
     assert json.loads((extended / train.SUMMARY_FILE).read_text())["env_steps"] == 40
@@ -142,6 +143,9 @@ def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole,
         (["--task", "valve", "--method", "r3l", "--profile", "fast", "--out", "x"], "invalid choice: 'fast'"),
         (["--task", "valve", "--method", "r3l", "--vae-encoder-head", "pool", "--out", "x"], "invalid choice: 'pool'"),
         (["--task", "valve", "--method", "reset_controller_vae", "--reset-goal", "3", "--out", "x"], "--reset-goal"),
+        (["--out", "x"], "--task and --method are required, but with --resume"),
+        (["--task", "valve", "--out", "x", "--resume"], "--task and --method are required"),
+        (["--out", "x", "--resume", "--profile", "cpu"], "a run resumed from its config.json keeps its own"),
     ],
 )
 def test_bad_arguments_exit_with_one_message(argv, message, capsys):
