@@ -392,11 +392,16 @@ def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
         ) from None
     except (OSError, json.JSONDecodeError) as error:
         raise RunError(f"{path} is unreadable: {error}") from error
-    for dotted, value in ADDED_FIELDS.items():
-        *parents, name = dotted.split(".")
-        functools.reduce(lambda group, key: group.setdefault(key, {}), parents, stored).setdefault(name, value)
+    if not isinstance(stored, dict) or not isinstance(stored.get("seeds"), int):
+        raise RunError(f"{path} does not hold a run's config (no seed count)")
     seeds = stored.pop("seeds")
-    return overrides.from_json(RunConfig, stored, str(path)), seeds
+    try:
+        for dotted, value in ADDED_FIELDS.items():
+            *parents, name = dotted.split(".")
+            functools.reduce(lambda group, key: group.setdefault(key, {}), parents, stored).setdefault(name, value)
+        return overrides.from_json(RunConfig, stored, "config"), seeds
+    except (TypeError, AttributeError, ValueError) as error:
+        raise RunError(f"{path} does not hold a run config this version can read: {error}") from error
 
 
 def run_from_args(args: argparse.Namespace) -> tuple[RunConfig, int]:

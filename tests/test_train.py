@@ -217,6 +217,25 @@ def test_bad_settings_exit_with_one_message_and_write_nothing(setting, message, 
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    "stored, message",
+    [
+        (None, "holds no config.json: no run to resume"),
+        ({"seeds": 2, "iteration": {"bogus": 1}}, "config.iteration has keys this version does not know: bogus"),
+        ({"seeds": 2, "iteration": {"turn_length": 0}}, "turn_length must be >= 1"),
+    ],
+)
+def test_a_resume_from_a_missing_or_foreign_config_json_is_refused_untouched(stored, message, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    if stored is not None:
+        (run_dir / train.CONFIG_FILE).write_text(json.dumps(stored))
+    before = sorted((p.name, p.read_bytes()) for p in run_dir.iterdir())
+    assert train.main(["--out", str(run_dir), "--resume"]) == 1
+    assert message in capsys.readouterr().err
+    assert sorted((p.name, p.read_bytes()) for p in run_dir.iterdir()) == before
+
+
 def test_goal_images_for_a_state_method_are_refused(tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
