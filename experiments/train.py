@@ -138,9 +138,9 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
 VIDEO_SIZE = 64
 
 
-def write_videos(run_dir: Path, iteration: it.Iteration, states: it.RunState, count: int, key: jax.Array) -> list[Path]:
-    """GIFs of seed 0's final task policy from the first `count` evaluation starts, rendered at
-    64x64 from the task's camera (whatever the policy observed), one control step per frame."""
+def write_videos(folder: Path, iteration: it.Iteration, states: it.RunState, count: int, key: jax.Array) -> list[Path]:
+    """GIFs of seed 0's task policy from the first `count` evaluation starts, rendered at 64x64
+    from the task's camera (whatever the policy observed), one control step per frame."""
     starts = tuple(range(min(count, len(iteration.env.eval_starts))))
     if not starts:
         return []
@@ -148,8 +148,7 @@ def write_videos(run_dir: Path, iteration: it.Iteration, states: it.RunState, co
     qpos = it.make_evaluation_trajectories(iteration, starts)(first_seed, key)
     viewer = envs.load(iteration.config.task, physics="c", image_size=VIDEO_SIZE)
     frames = np.asarray(jax.jit(jax.vmap(jax.vmap(viewer.render)))(qpos))  # [H + 1, starts, S, S, 3]
-    folder = run_dir / "videos"
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     return [write_video(frames[:, i], folder / f"eval_start_{start}.gif", scale=2) for i, start in enumerate(starts)]
 
 
@@ -183,6 +182,46 @@ def seed_means(metrics: dict) -> dict:
     return record
 
 
+def seed_keys(config: RunConfig, seeds: int, mesh) -> jax.Array:
+    return sharding.shard_seeds(jax.random.split(jax.random.key(config.seed), seeds), mesh)
+
+
+def evaluation_key(config: RunConfig) -> jax.Array:
+    """The key every evaluation of the run folds its env step into: a stream of its own."""
+    return jax.random.key(config.seed + 4_000_037)
+
+
+def stacked(vae_state: vae.VAEState | None, seeds: int, mesh):
+    """The one frozen VAE, repeated for every seed (None for a method without one)."""
+    if vae_state is None:
+        return None
+    return sharding.shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * seeds), vae_state), mesh)
+
+
+def restored_states(
+    run_dir: Path, iteration: it.Iteration, config: RunConfig, seeds: int, step: int | None = None
+) -> tuple[it.RunState, int]:
+    """The run's checkpoint at `step` (the newest when None), placed as `iteration` wants it."""
+    uses_vae = config.iteration.method_spec.encoder == "vae"
+    fresh_vae = (lambda: vae.init(iteration.networks.vae, jax.random.key(0))) if uses_vae else (lambda: None)
+    like = jax.eval_shape(
+        lambda keys: iteration.init(keys, stacked(fresh_vae(), seeds, iteration.mesh)),
+        seed_keys(config, seeds, iteration.mesh),
+    )
+    wanted = run_dict(config, seeds)
+    try:
+        return checkpoint.restore(
+            run_dir,
+            sharding.seed_sharded_shapes(like, iteration.mesh),
+            wanted,
+            step=step,
+            ignore=RESUMABLE_CHANGES,
+            added=ADDED_FIELDS,
+        )
+    except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError, FileNotFoundError) as error:
+        raise RunError(str(error)) from error
+
+
 def train(
     config: RunConfig,
     seeds: int,
@@ -198,31 +237,16 @@ def train(
     iteration = it.make_iteration(config.iteration, seeds, mesh=mesh)
     goals = sharding.replicate(goal_examples(run_dir, config, goal_images), mesh)
     evaluate = it.make_evaluate(iteration, seeds)
-    seed_keys = sharding.shard_seeds(jax.random.split(jax.random.key(config.seed), seeds), mesh)
-    uses_vae = config.iteration.method_spec.encoder == "vae"
-    start = checkpoint.latest_step(run_dir) if resume else None
-
-    def stacked(vae_state):
-        if vae_state is None:
-            return None
-        return sharding.shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * seeds), vae_state), mesh)
-
-    if start is None:
-        states = iteration.init(seed_keys, stacked(pretrained_vae(run_dir, config, iteration) if uses_vae else None))
-        start = 0
+    if resume and checkpoint.latest_step(run_dir) is not None:
+        states, start = restored_states(run_dir, iteration, config, seeds)
     else:
-        fresh_vae = (lambda: vae.init(iteration.networks.vae, jax.random.key(0))) if uses_vae else (lambda: None)
-        like = sharding.seed_sharded_shapes(
-            jax.eval_shape(lambda keys: iteration.init(keys, stacked(fresh_vae())), seed_keys), mesh
-        )
-        try:
-            states, start = checkpoint.restore(run_dir, like, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
-        except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
-            raise RunError(str(error)) from error
+        uses_vae = config.iteration.method_spec.encoder == "vae"
+        vae_state = pretrained_vae(run_dir, config, iteration) if uses_vae else None
+        states, start = iteration.init(seed_keys(config, seeds, mesh), stacked(vae_state, seeds, mesh)), 0
 
     per_cycle = iteration.env_steps_per_cycle
     eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
-    eval_key = jax.random.key(config.seed + 4_000_037)
+    eval_key = evaluation_key(config)
     cycles_done = start // per_cycle
     total_cycles = -(-config.env_steps // per_cycle)
     last_eval = None
@@ -270,7 +294,7 @@ def train(
         "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
     }
     if sharding.is_writer():
-        write_videos(run_dir, iteration, states, videos, eval_key)
+        write_videos(run_dir / "videos", iteration, states, videos, eval_key)
         (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -5,6 +5,7 @@ with one clear message."""
 import functools
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import train
+from experiments import evaluate, train
 from experiments.profiles import ADDED_FIELDS
 from r3l_jax import checkpoint
 
@@ -106,6 +107,21 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
+
+
+def test_a_checkpoint_evaluated_again_gives_the_numbers_the_run_logged(whole, tmp_path, capsys):
+    run_dir = tmp_path / "copy"
+    shutil.copytree(whole, run_dir)
+    assert evaluate.main([str(run_dir), "--videos", "1"]) == 0
+    record = json.loads((run_dir / "evaluations" / "40.json").read_text())
+    summary = json.loads((run_dir / train.SUMMARY_FILE).read_text())
+    assert (record["eval_measure"], record["eval_success"]) == (summary["eval_measure"], summary["eval_success"])
+    assert (run_dir / "videos" / "40" / "eval_start_0.gif").exists()
+    capsys.readouterr()
+    assert evaluate.main([str(run_dir), "--videos", "0"]) == 1  # it never replaces what it wrote
+    assert "40.json exists already" in capsys.readouterr().err
+    assert evaluate.main([str(run_dir), "--step", "7"]) == 1
+    assert "no checkpoint at step 7; it has 35, 40" in capsys.readouterr().err
 
 
 def forget_later_fields(run_dir: Path) -> None:
