@@ -44,7 +44,11 @@ SPEED_FIELDS = ("iteration.overlap_physics",)
 RESUMABLE_CHANGES = SCHEDULE_FIELDS + SPEED_FIELDS
 # Config keys added after runs were made, each with the value all those runs had: a run directory
 # written before the key existed resumes when this run has that value.
-ADDED_FIELDS = {"iteration.learner.vae.encoder_head": "flatten"}
+ADDED_FIELDS = {
+    "iteration.learner.vae.encoder_head": "flatten",
+    "iteration.extrinsic_weights": [1.0, 1.0],
+    "iteration.rnd_weights": [1.0, 1.0],
+}
 
 
 @dataclasses.dataclass(frozen=True)

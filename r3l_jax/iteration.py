@@ -72,6 +72,10 @@ class IterationConfig:
     # updates_per_step / num_envs (1, as the authors, for one env).
     updates_per_step: int = 1
     vice_steps: int = 5  # n_VICE per cycle
+    # c_ext and c_RND of (the task policy, the second policy): the authors' ext_reward_coeffs and
+    # rnd_int_rew_coeffs, all 1. A term the method does not give a policy stays off at any weight.
+    extrinsic_weights: tuple[float, float] = (1.0, 1.0)
+    rnd_weights: tuple[float, float] = (1.0, 1.0)
     replay_capacity: int = 500_000  # transitions per buffer
     shared_replay: bool = True
     image_size: int = 32
@@ -94,6 +98,14 @@ class IterationConfig:
             raise ValueError(f"vice_steps must be >= 0, got {self.vice_steps}")
         if self.program not in ("cycle", "step"):
             raise ValueError(f"program must be 'cycle' or 'step', got {self.program!r}")
+        for name in ("extrinsic_weights", "rnd_weights"):
+            weights = getattr(self, name)
+            if len(weights) != 2 or not all(np.isfinite(w) for w in weights):
+                raise ValueError(f"{name} must be two finite numbers (task policy, second policy), got {weights}")
+        for name, weights in reward_weights(self).items():
+            if weights.extrinsic == 0 and weights.rnd == 0:
+                policy = "task" if name == "forward" else "second"
+                raise ValueError(f"the reward weights leave the {policy} policy of {self.method} no reward")
 
     @property
     def method_spec(self) -> methods.Method:
@@ -169,6 +181,20 @@ def _roles(method: methods.Method) -> tuple[tuple[str, methods.PolicyRole], ...]
     return (("forward", method.forward),) + (() if method.second is None else (("perturb", method.second),))
 
 
+def reward_weights(config: IterationConfig) -> dict[str, ts.RewardWeights]:
+    """Each policy's (c_ext, c_RND): the config's weights for the terms its method's role has."""
+    return {
+        name: ts.RewardWeights(extrinsic * role.extrinsic_weight, rnd * role.rnd_weight)
+        for (name, role), extrinsic, rnd in zip(
+            _roles(config.method_spec), config.extrinsic_weights, config.rnd_weights
+        )
+    }
+
+
+def _nothing_measured(dtype) -> Any:
+    return jnp.array(jnp.nan if jnp.issubdtype(dtype, jnp.floating) else 0, dtype)
+
+
 def _mean_metrics(metrics: dict) -> dict:
     return jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
 
@@ -232,8 +258,8 @@ def make_iteration(
     )
     roles = _roles(method)
     policy_updates = {
-        name: ts.make_policy_update(networks, learner, replay, ts.RewardWeights(role.extrinsic_weight, role.rnd_weight))
-        for name, role in roles
+        name: ts.make_policy_update(networks, learner, replay, weights)
+        for name, weights in reward_weights(config).items()
     }
     vice_update = None if networks.vice is None else vice.make_update(networks.vice, learner)
 
@@ -280,8 +306,9 @@ def make_iteration(
 
         def update(learners, may_start=True):
             """`updates_per_step` updates once the replay holds a turn (before that, the learners
-            stay as they are and the metrics are zeros), and the loop's final count. The trip
-            count reads `may_start`, so the updates start only once it exists."""
+            stay as they are, the losses read NaN, which the log keeps as no value, and the
+            non-finite flags False), and the loop's final count. The trip count reads `may_start`,
+            so the updates start only once it exists."""
             trips = jnp.where(ready & may_start, config.updates_per_step, 0)
 
             def one_update(carry):
@@ -290,7 +317,7 @@ def make_iteration(
                 return count + 1, learners, metrics
 
             shapes = jax.eval_shape(one_update, (0, learners, None))[2]
-            no_metrics = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            no_metrics = jax.tree.map(lambda x: jnp.full(x.shape, _nothing_measured(x.dtype)), shapes)
             count, learners, metrics = jax.lax.while_loop(
                 lambda carry: carry[0] < trips, one_update, (jnp.int32(0), learners, no_metrics)
             )

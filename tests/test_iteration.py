@@ -13,6 +13,7 @@ import pytest
 from envs import goals as goal_data
 from r3l_jax import counters, methods, vae
 from r3l_jax import iteration as it
+from r3l_jax import train_state as ts
 from r3l_jax.config import tiny
 
 SEEDS, H = 2, 3
@@ -75,8 +76,10 @@ def test_only_exact_duplicates_are_skipped():
 @pytest.mark.parametrize("name", DISTINCT)
 def test_every_method_runs_with_finite_metrics(name, examples):
     iteration, state, goals = start(small_config(name, program="cycle"), examples)
-    for _ in range(2):
-        state, metrics = iteration.cycle(state, goals)
+    state, first = iteration.cycle(state, goals)
+    # No update runs before the replay holds a turn: its losses are no value, not zeros.
+    assert np.all(np.isnan(first["forward/sac/critic_loss"])) and not np.any(first["forward/sac/nonfinite"])
+    state, metrics = iteration.cycle(state, goals)
     for key, value in metrics.items():
         assert np.all(np.isfinite(value)), key
         assert np.shape(value) == (SEEDS,), key
@@ -160,6 +163,16 @@ def test_bad_iteration_settings_are_named():
         dataclasses.replace(small_config("vice"), task="cube")
     with pytest.raises(ValueError, match="turn_length must be >= 1"):
         it.IterationConfig(turn_length=0)
+
+
+def test_reward_weights_scale_only_the_terms_a_method_gives_each_policy():
+    weights = it.reward_weights(small_config("r3l", extrinsic_weights=(2.0, 5.0), rnd_weights=(0.5, 3.0)))
+    assert weights == {"forward": ts.RewardWeights(2.0, 0.5), "perturb": ts.RewardWeights(0.0, 3.0)}
+    assert it.reward_weights(small_config("vice", rnd_weights=(4.0, 4.0))) == {"forward": ts.RewardWeights(1.0, 0.0)}
+    with pytest.raises(ValueError, match="leave the second policy of r3l no reward"):
+        small_config("r3l", rnd_weights=(1.0, 0.0))
+    with pytest.raises(ValueError, match="rnd_weights must be two finite numbers"):
+        small_config("r3l", rnd_weights=(1.0, float("inf")))
 
 
 def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():

@@ -141,6 +141,7 @@ def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole,
     resume = [*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]
     # An absent added field reads as the value runs had before it: any other value is refused.
     assert train.main([*resume, "--vae-encoder-head", "keypoints"]) == 1
+    assert train.main([*resume, "--set", "iteration.rnd_weights=2,1"]) == 1
     # Given only --out, a resume reads the rest from the run's config.json.
     assert train.main(["--out", str(extended), "--env-steps", "40", "--resume", "--no-progress", "--videos", "0"]) == 0
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
