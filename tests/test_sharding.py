@@ -160,7 +160,8 @@ def test_sharded_run_resumes_bitwise_and_matches_fewer_and_one_device(tmp_path):
             np.testing.assert_array_equal(a, b)
     for a, b in zip(metric_rows(single), metric_rows(sharded), strict=True):
         assert a.keys() == b.keys()
-        np.testing.assert_allclose([a[k] for k in sorted(a)], [b[k] for k in sorted(b)], rtol=1e-4, atol=1e-6)
+        values = [np.array([row[k] for k in sorted(row)], float) for row in (a, b)]  # null (no update yet): NaN
+        np.testing.assert_allclose(*values, rtol=1e-4, atol=1e-6)
 
 
 if __name__ == "__main__":
