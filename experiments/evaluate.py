@@ -41,7 +41,7 @@ def evaluate_checkpoint(run_dir: Path, step: int | None, videos: int) -> dict:
         if path.exists():
             raise train.RunError(f"{path} exists already; move it away to evaluate step {step} again")
 
-    iteration = it.make_iteration(config.iteration, seeds, mesh=sharding.seed_mesh(seeds))
+    iteration = it.make_iteration(config.iteration, seeds)
     states, step = train.restored_states(run_dir, iteration, config, seeds, step)
     key = jax.random.fold_in(train.evaluation_key(config), step)
     measures = sharding.to_host(it.make_evaluate(iteration, seeds)(states, key))
