@@ -1,10 +1,12 @@
 """Does the fast physics resolution move the objects as the authors' reference resolution does?
 
-    python -m benchmarks.physics_fidelity [--steps 100] [--out fidelity.json]
+    python -m benchmarks.physics_fidelity [--steps 100] [--contacts claw] [--motion gait] [--out fidelity.json]
 
-Every task's evaluation starts are driven by the scripted finger gait (`envs.scripted`) under
+Every task's evaluation starts are driven by the scripted finger gait (`envs.scripted`), or with
+`--motion random` by random commands, which drive the fingers into each other and the arena, under
 `envs.scene.FAST` and under `envs.scene.REFERENCE` (MuJoCo C, 0.0025 s x 40 substeps, Newton with
-50 iterations, elliptic cones, condim 4), both on the C engine.
+50 iterations, elliptic cones, condim 4), both on the C engine, with the contact set `--contacts`
+(`envs.scene.CONTACT_SETS`; the environments' default unless given).
 
 Contact-rich pushing is chaotic: whether a fingertip lands left or right of a prong's edge decides
 the next second, so the reference does not even track itself. The tolerance is therefore the
@@ -28,22 +30,39 @@ import numpy as np
 
 import envs
 from envs import dclaw, free_object, scripted
-from envs.scene import FAST, REFERENCE, PhysicsOptions
+from envs.env import EnvConfig
+from envs.scene import CONTACT_SETS, FAST, REFERENCE, PhysicsOptions
 
 PERTURBATION = 1e-3  # m or rad, added to every object coordinate of the start
 SLACK = 1.5
 MAX_PENETRATION = 0.003
 MAX_SPEED = 50.0  # rad/s or m/s: anything faster has exploded
+HELD_STEPS = 5  # control steps each random command is held, so the joints reach the ends of their ranges
 # Per task, one gait cycle must agree within a third of the success tolerance (valve 15 degrees,
 # beads 2 cm, free object 0.15 pose distance ~ 3.75 cm or 27 degrees).
 FIRST_CYCLE_TOLERANCE = {"valve": math.radians(5), "beads": 0.0067, "free_object": 0.05}
 
 
+def random_commands(steps: int) -> np.ndarray:
+    """(steps, 9) normalized actions uniform in [-1, 1], each held HELD_STEPS steps (seed 0). The
+    gait moves every finger alike, so only these bring fingers together."""
+    commands = np.random.default_rng(0).uniform(-1, 1, (-(-steps // HELD_STEPS), dclaw.NUM_JOINTS))
+    return np.repeat(commands, HELD_STEPS, axis=0)[:steps].astype(np.float32)
+
+
+MOTIONS = {"gait": scripted.finger_sweep, "random": random_commands}
+
+
 def object_trajectories(
-    task: str, options: PhysicsOptions, starts: np.ndarray, actions: np.ndarray, perturbation: float = 0.0
+    task: str,
+    options: PhysicsOptions,
+    starts: np.ndarray,
+    actions: np.ndarray,
+    perturbation: float = 0.0,
+    contacts: str = EnvConfig.contacts,
 ) -> np.ndarray:
     """(starts, steps, object qpos) under `options`, every start driven by the same actions."""
-    env = envs.load(task, physics="c", options=options, num_threads=1, image_size=None)
+    env = envs.load(task, physics="c", options=options, num_threads=1, image_size=None, contacts=contacts)
 
     def rollout(start):
         state = env.reset_to(jax.random.key(0), start + perturbation)
@@ -69,9 +88,11 @@ def deviation(task: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return position / free_object.POSITION_SCALE + yaw / math.pi
 
 
-def contact_health(task: str, options: PhysicsOptions, starts: np.ndarray, actions: np.ndarray) -> dict:
+def contact_health(
+    task: str, options: PhysicsOptions, starts: np.ndarray, actions: np.ndarray, contacts: str = EnvConfig.contacts
+) -> dict:
     """Deepest penetration and fastest joint over every substep, with MuJoCo C stepped by hand."""
-    env = envs.load(task, physics="c", options=options, image_size=None)
+    env = envs.load(task, physics="c", options=options, image_size=None, contacts=contacts)
     model, data = env.mj_model, mujoco.MjData(env.mj_model)
     deepest, fastest = 0.0, 0.0
     for start in starts:
@@ -88,12 +109,14 @@ def contact_health(task: str, options: PhysicsOptions, starts: np.ndarray, actio
     return {"max_penetration_m": deepest, "max_speed": fastest}
 
 
-def evaluate(task: str, options: PhysicsOptions, steps: int) -> dict:
+def evaluate(
+    task: str, options: PhysicsOptions, steps: int, contacts: str = EnvConfig.contacts, motion: str = "gait"
+) -> dict:
     starts = envs.TASKS[task].eval_starts
-    actions = scripted.finger_sweep(steps)
-    reference = object_trajectories(task, REFERENCE, starts, actions)
-    perturbed = object_trajectories(task, REFERENCE, starts, actions, PERTURBATION)
-    candidate = object_trajectories(task, options, starts, actions)
+    actions = MOTIONS[motion](steps)
+    reference = object_trajectories(task, REFERENCE, starts, actions, contacts=contacts)
+    perturbed = object_trajectories(task, REFERENCE, starts, actions, PERTURBATION, contacts)
+    candidate = object_trajectories(task, options, starts, actions, contacts=contacts)
     floor = deviation(task, perturbed, reference)
     error = deviation(task, candidate, reference)
     cycle = scripted.PERIOD
@@ -105,7 +128,7 @@ def evaluate(task: str, options: PhysicsOptions, steps: int) -> dict:
         "first_cycle_tolerance": FIRST_CYCLE_TOLERANCE[task],
         "object_travel_reference": float(deviation(task, reference[:, -1:], reference[:, :1]).mean()),
         "object_travel_candidate": float(deviation(task, candidate[:, -1:], candidate[:, :1]).mean()),
-        **contact_health(task, options, starts, actions),
+        **contact_health(task, options, starts, actions, contacts),
     }
     result["passed"] = bool(
         result["deviation"] <= SLACK * result["reference_spread"]
@@ -119,9 +142,11 @@ def evaluate(task: str, options: PhysicsOptions, steps: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--contacts", default=EnvConfig.contacts, choices=CONTACT_SETS, help="the model version")
+    parser.add_argument("--motion", default="gait", choices=list(MOTIONS))
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args()
-    results = [evaluate(task, FAST, args.steps) for task in envs.TASKS]
+    results = [evaluate(task, FAST, args.steps, args.contacts, args.motion) for task in envs.TASKS]
     header = (
         "task",
         "reference_spread",
@@ -134,14 +159,24 @@ def main() -> None:
         "max_speed",
         "passed",
     )
-    print(f"FAST = {FAST}\nREFERENCE = {REFERENCE}\n{args.steps} control steps from every evaluation start")
+    print(f"FAST = {FAST}\nREFERENCE = {REFERENCE}\ncontacts = {args.contacts!r}")
+    print(f"{args.steps} control steps of the {args.motion} motion from every evaluation start")
     print(" | ".join(header))
     for r in results:
         print(" | ".join(f"{r[h]:.4f}" if isinstance(r[h], float) else str(r[h]) for h in header))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(
-                {"fast": str(FAST), "reference": str(REFERENCE), "steps": args.steps, "results": results}, f, indent=2
+                {
+                    "fast": str(FAST),
+                    "reference": str(REFERENCE),
+                    "contacts": args.contacts,
+                    "motion": args.motion,
+                    "steps": args.steps,
+                    "results": results,
+                },
+                f,
+                indent=2,
             )
 
 

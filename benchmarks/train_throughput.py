@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +34,7 @@ from jax.sharding import Mesh
 
 import envs
 from experiments.profiles import PROFILES, make_run_config
-from r3l_jax import counters, sharding, vae
+from r3l_jax import counters, sharding, vae, vice
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
 from r3l_jax.config import CONV_DTYPES, CONV_IMPLS
@@ -114,33 +115,76 @@ def time_iteration(config: it.IterationConfig, seeds: int, program: str, cycles:
     return time_iterations([config], seeds, program, cycles, mesh)[0]
 
 
+def _per_seed(fn: Callable) -> Callable:
+    return jax.jit(jax.vmap(fn))
+
+
+def _classifier_steps_per_env_step(config: it.IterationConfig) -> float:
+    """Classifier updates (all of a method's classifiers) per batched env step of the cycle."""
+    method = config.method_spec
+    classifiers = sum(role.extrinsic == "vice" for role in method.roles)
+    trainings = len(method.roles) if config.vice_cadence == "turn" else 1
+    return config.vice_steps * trainings * classifiers / (config.turn_length * len(method.roles))
+
+
 def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
-    """Seconds of one batched env step's parts: physics, render, one task-policy update; and the renderer."""
-    iteration, state, _ = _start(config, seeds, "cycle")
-    batch = seeds * config.num_envs
-    env = iteration.env
+    """Milliseconds of each part of one batched env step (all seeds vmapped), each jitted and timed
+    alone: the physics, the render, the VAE's encoding of the step's pixels; of the task policy's
+    update: the replay sample, the VICE reward, the RND step and the SAC step (and the whole update
+    as it runs); and the classifier's training, spread over the env steps it follows."""
+    iteration, state, goals = _start(config, seeds, "cycle")
+    learner, networks, replay = iteration.learner, iteration.networks, iteration.replay
+    env, batch = iteration.env, seeds * config.num_envs
     no_pixels = envs.load(config.task, physics=config.physics, num_envs=batch, image_size=None)
-    flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), state.env)
     bare = jax.vmap(no_pixels.reset)(jax.random.split(jax.random.key(1), batch))
-    actions = jnp.zeros((batch, env.action_size))
-    physics_only = jax.jit(jax.vmap(no_pixels.step))
-    render = jax.jit(jax.vmap(env.render))
-    role = config.method_spec.forward
-    update = ts.make_policy_update(
-        iteration.networks,
-        iteration.learner,
-        iteration.replay,
-        ts.RewardWeights(role.extrinsic_weight, role.rnd_weight),
-    )
-    # The replay is read, not written: leaving it out of the outputs keeps a copy of it out of the time.
-    policy_step = jax.jit(jax.vmap(lambda p, k: update(p, k)[0].replace(replay=None)))
-    keys = jax.random.split(jax.random.key(2), seeds)
-    return {
-        "renderer": env.renderer,
-        "physics_s": _seconds_per_call(lambda: jax.block_until_ready(physics_only(bare, actions)), calls),
-        "render_s": _seconds_per_call(lambda: jax.block_until_ready(render(flat.physics.qpos)), calls),
-        "update_s": _seconds_per_call(lambda: jax.block_until_ready(policy_step(state.train.forward, keys)), calls),
+    flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), state.env)
+    forward, keys = state.train.forward, jax.random.split(jax.random.key(2), seeds)
+    updates = ts.make_updates(networks, learner)
+    sample = _per_seed(lambda policy, key: replay.sample(policy.replay, key, learner.sac.batch_size))
+    samples = sample(forward, keys)
+
+    def timed(fn, *args) -> float:
+        return 1e3 * _seconds_per_call(lambda: jax.block_until_ready(fn(*args)), calls)
+
+    parts = {
+        "physics": timed(jax.jit(jax.vmap(no_pixels.step)), bare, jnp.zeros((batch, env.action_size))),
+        "render": timed(jax.jit(jax.vmap(env.render)), flat.physics.qpos),
     }
+    if networks.vae is not None:
+        encode = _per_seed(lambda vae_state, pixels: vae.encode(networks.vae, vae_state.params, pixels))
+        parts["VAE encode"] = timed(encode, state.train.vae, state.env.obs["pixels"])
+    parts["replay sample"] = timed(sample, forward, keys)
+    if forward.vice is not None:
+        reward = vice.make_reward(networks.vice, learner)
+        parts["VICE reward"] = timed(_per_seed(lambda p, b: reward(p.vice.params, b["obs"])), forward, samples)
+    if forward.rnd is not None:
+        parts["RND step"] = timed(_per_seed(lambda p, b: updates.rnd(p.rnd, b["obs"])[0]), forward, samples)
+    no_reward = jnp.zeros((seeds, learner.sac.batch_size))
+    parts["SAC step"] = timed(
+        _per_seed(lambda p, b, r, k: updates.sac(p.sac, b, r, k)[0]), forward, samples, no_reward, keys
+    )
+    if forward.vice is not None:
+        parts["VICE training"] = _classifier_steps_per_env_step(config) * timed(
+            _per_seed(lambda t, k: _classifier_step(iteration, updates, t, goals.forward, k)), state.train, keys
+        )
+    role = config.method_spec.forward
+    update = ts.make_policy_update(networks, learner, replay, ts.RewardWeights(role.extrinsic_weight, role.rnd_weight))
+    # The replay is read, not written: leaving it out of the outputs keeps a copy of it out of the time.
+    policy_step = _per_seed(lambda p, k: update(p, k)[0].replace(replay=None))
+    return {"renderer": env.renderer, "ms": parts, "task_policy_update_ms": timed(policy_step, forward, keys)}
+
+
+def _classifier_step(iteration: it.Iteration, updates: ts.Updates, train: ts.TrainState, goals: dict, key):
+    """One step of the task policy's classifier, as the cycle takes it: goal examples (encoded by
+    the VAE where the classifier reads latents) against as many replay observations."""
+    config, learner = iteration.config, iteration.learner
+    key_goal, key_negative, key_update = jax.random.split(key, 3)
+    n = learner.vice.batch_size
+    positives = {"pixels": goals["pixels"][jax.random.randint(key_goal, (n,), 0, goals["pixels"].shape[0])]}
+    if config.rewards_read_latent:
+        positives = {"latent": vae.encode(iteration.networks.vae, train.vae.params, positives["pixels"])}
+    negatives = iteration.replay.sample(train.forward.replay, key_negative, n)["obs"]
+    return updates.vice(train.forward.vice, positives, negatives, key_update)[0]
 
 
 def main() -> None:
@@ -155,13 +199,21 @@ def main() -> None:
     parser.add_argument("--conv-impls", nargs="+", default=["patches"], choices=CONV_IMPLS)
     parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=CONV_DTYPES)
     parser.add_argument("--physics-overlap", nargs="+", default=["on"], choices=["on", "off"])
+    parser.add_argument(
+        "--reward-obs", nargs="+", default=["pixels"], choices=["pixels", "latent"], help="IterationConfig.reward_obs"
+    )
     parser.add_argument("--out")
     args = parser.parse_args()
     if min(args.seeds) < 1 or args.cycles < 1:
         parser.error("--seeds and --cycles must be >= 1")
     config = make_run_config(args.profile, args.task, args.method).iteration
     config = dataclasses.replace(config, replay_capacity=args.replay_capacity)
-    convs = [{"conv_impl": impl, "conv_dtype": dtype} for impl in args.conv_impls for dtype in args.conv_dtypes]
+    convs = [
+        {"conv_impl": impl, "conv_dtype": dtype, "reward_obs": reward_obs}
+        for impl in args.conv_impls
+        for dtype in args.conv_dtypes
+        for reward_obs in args.reward_obs
+    ]
     variants = [{**conv, "overlap_physics": overlap} for conv in convs for overlap in args.physics_overlap]
     report = {
         "device": str(jax.devices()[0].device_kind),
@@ -172,7 +224,7 @@ def main() -> None:
         "rows": [],
     }
     print(f"{report['device']} ({report['backend']}), {args.method} on {args.task}, profile {args.profile}")
-    header = f"{'seeds':>5} {'variant':>30} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18}"
+    header = f"{'seeds':>5} {'variant':>38} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18}"
     print(f"{header} {'first cycle s':>14}")
     for seeds in args.seeds:
         variant_configs = [with_variant(config, **variant) for variant in variants]
@@ -180,19 +232,17 @@ def main() -> None:
             for variant, row in zip(variants, time_iterations(variant_configs, seeds, program, args.cycles)):
                 report["rows"].append({**variant, **row})
                 print(
-                    f"{seeds:>5} {variant_name(variant):>30} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
+                    f"{seeds:>5} {variant_name(variant):>38} {program:>8} {row['env_steps_per_s_per_seed']:>17,.1f} "
                     f"{row['grad_steps_per_s_per_seed']:>18,.1f} {row['first_cycle_s']:>14.1f}",
                     flush=True,
                 )
         for conv in convs:  # the parts do not depend on the overlap
-            parts = time_parts(with_variant(config, **conv), seeds, calls=5)
+            cycle_config = with_variant(config, **conv)
+            parts = time_parts(cycle_config, seeds, calls=5)
+            cycles = [r for r in report["rows"] if r.get("seeds") == seeds and "program" in r and _same_conv(r, conv)]
             report["rows"].append({"seeds": seeds, **conv, "parts": parts})
-            print(
-                f"{seeds:>5} {conv_name(conv):>30} parts of one env step: physics {1e3 * parts['physics_s']:.2f} ms, "
-                f"render ({parts['renderer']}) {1e3 * parts['render_s']:.2f} ms, "
-                f"task-policy update {1e3 * parts['update_s']:.2f} ms",
-                flush=True,
-            )
+            for line in parts_lines(cycle_config, seeds, conv, parts, cycles):
+                print(line, flush=True)
         if args.out:
             with open(args.out, "w") as f:
                 json.dump(report, f, indent=2)
@@ -201,14 +251,39 @@ def main() -> None:
 
 
 def with_variant(
-    config: it.IterationConfig, conv_impl: str, conv_dtype: str, overlap_physics: str = "on"
+    config: it.IterationConfig, conv_impl: str, conv_dtype: str, reward_obs: str = "pixels", overlap_physics: str = "on"
 ) -> it.IterationConfig:
     learner = dataclasses.replace(config.learner, conv_impl=conv_impl, conv_dtype=conv_dtype)
-    return dataclasses.replace(config, learner=learner, overlap_physics=overlap_physics == "on")
+    return dataclasses.replace(config, learner=learner, reward_obs=reward_obs, overlap_physics=overlap_physics == "on")
+
+
+def _same_conv(row: dict, conv: dict) -> bool:
+    return all(row.get(key) == value for key, value in conv.items())
 
 
 def conv_name(row: dict) -> str:
-    return f"{row['conv_impl']} {row['conv_dtype']}"
+    reward_obs = row.get("reward_obs", "pixels")
+    return f"{row['conv_impl']} {row['conv_dtype']}" + ("" if reward_obs == "pixels" else ", rewards on latents")
+
+
+def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict, cycles: list[dict]) -> list[str]:
+    """The parts of one env step, and against each timed cycle's time per env step the rest: host
+    round trips, replay writes, the loop itself (with the physics overlapped, the part of the
+    physics hidden behind the updates comes off the rest)."""
+    ms = parts["ms"]
+    listed = ", ".join(f"{name} {value:.2f}" for name, value in ms.items())
+    lines = [
+        f"{seeds:>5} {conv_name(conv):>38} parts of one env step, ms: {listed}; "
+        f"the whole task-policy update {parts['task_policy_update_ms']:.2f} (render: {parts['renderer']})"
+    ]
+    steps_per_cycle = config.turn_length * len(config.method_spec.roles)
+    for row in cycles:
+        per_step = 1e3 * row["seconds_per_cycle"] / steps_per_cycle
+        lines.append(
+            f"{seeds:>5} {variant_name(row):>38} {row['program']}: {per_step:.2f} ms per env step, "
+            f"the parts sum to {sum(ms.values()):.2f}, the rest {per_step - sum(ms.values()):.2f}"
+        )
+    return lines
 
 
 def variant_name(row: dict) -> str:

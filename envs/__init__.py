@@ -23,9 +23,7 @@ def load(name: str, **overrides) -> Env:
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
-        raise ValueError(
-            f"unknown override(s) {', '.join(unknown)} for {name!r}; valid: {', '.join(sorted(fields))}"
-        )
+        raise ValueError(f"unknown override(s) {', '.join(unknown)} for {name!r}; valid: {', '.join(sorted(fields))}")
     return Env(TASKS[name], EnvConfig(**overrides))
 
 

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.scene import SceneSpec, claw_object_pairs
+from envs.scene import SceneSpec, claw_object_pairs, fingertip_pairs
 from envs.task import Camera, Task
 
 RADIUS = 0.0175
@@ -51,9 +51,11 @@ SCENE = SceneSpec(
     mount_yaw=math.pi / 6,
     world_xml=WORLD,
     # Beads stay in order on the rod, so only neighbours touch, and only the end beads reach a stop.
-    pairs=claw_object_pairs(BEADS)
-    + tuple(zip(BEADS[:-1], BEADS[1:]))
-    + ((BEADS[0], "stop-1"), (BEADS[-1], "stop+1")),
+    pairs=claw_object_pairs(BEADS) + tuple(zip(BEADS[:-1], BEADS[1:])) + ((BEADS[0], "stop-1"), (BEADS[-1], "stop+1")),
+    # The fingertips hit the stops' boxes (the stops' planes are infinite: only the beads, which
+    # cannot pass them, collide with those). The rod has no pairs: fingers and beads pass through
+    # it, as in the authors' model (contype 2). The floor lies beyond every fingertip's reach.
+    obstacle_pairs=fingertip_pairs(("stop_box-1", "stop_box+1")),
 )
 
 

@@ -2,8 +2,9 @@
 
 The model is written from the R3L-era D'Claw facts (link lengths, limits, servo gains), in world
 coordinates with the fingers hanging down, from primitive geoms only so that the JAX renderer and
-every MJX collision routine support it. Only the middle link and the fingertip of each finger
-collide; which geoms they touch is declared by each scene as explicit contact pairs.
+every MJX collision routine support it. Which geoms touch is declared by each scene as explicit
+contact pairs: the middle link and the fingertip of each finger against the task's object, and
+(`finger_pairs`) the fingers against each other.
 """
 
 from __future__ import annotations
@@ -56,6 +57,25 @@ def collision_geoms() -> tuple[str, ...]:
     return tuple(f"{f}_{part}" for f in FINGERS for part in ("link1", "tip"))
 
 
+# The moving parts of a finger that another finger can touch. The first links of two fingers never
+# meet each other (their J0 axes are 10.7 cm apart and only tilt them), and the brackets and the
+# plate stay out of every tip's reach within the joints' command ranges: tests/test_envs.py checks
+# that sampled poses bring no geom pair together that has no contact pair.
+FINGER_PARTS = ("link0", "link1", "tip")
+
+
+def finger_pairs() -> tuple[tuple[str, str], ...]:
+    """Geom pairs of two different fingers that can touch: a real hand cannot cross its fingers."""
+    return tuple(
+        (f"{a}_{part_a}", f"{b}_{part_b}")
+        for i, a in enumerate(FINGERS)
+        for b in FINGERS[i + 1 :]
+        for part_a in FINGER_PARTS
+        for part_b in FINGER_PARTS
+        if (part_a, part_b) != ("link0", "link0")
+    )
+
+
 def _finger_xml(name: str, angle: float) -> str:
     x, y = BASE_RADIUS * math.cos(angle), BASE_RADIUS * math.sin(angle)
     # Local +y points at the claw's centre, so a negative J1 bends the finger outwards.
@@ -103,9 +123,7 @@ def claw_xml(mount_pos: tuple[float, float, float], mount_yaw: float = 0.0) -> t
     return body, "\n    ".join(actuators)
 
 
-def action_to_ctrl(
-    action: jnp.ndarray, claw_qpos: jnp.ndarray
-) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+def action_to_ctrl(action: jnp.ndarray, claw_qpos: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The D'Claw action pipeline, in the authors' order.
 
     Non-finite entries become 0, the action is clipped to [-1, 1] and scaled to joint targets

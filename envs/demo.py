@@ -1,6 +1,6 @@
 """Steps the three reset-free D'Claw tasks under jit, vmap and scan with the scripted finger gait.
 
-    python -m envs.demo [--envs 4] [--steps 100] [--physics auto]
+python -m envs.demo [--envs 4] [--steps 100] [--physics auto]
 """
 
 from __future__ import annotations
@@ -32,9 +32,11 @@ def run(task: str, num_envs: int, steps: int, physics: str) -> None:
     final, measures = jax.block_until_ready(program(states, actions))
     elapsed = time.perf_counter() - start
     measures = np.asarray(measures)
-    print(f"{task:<12} engine={env.engine:<3} {num_envs} envs x {steps} steps in {elapsed:5.1f} s (with compile); "
-          f"evaluation measure: start {measures[0].mean():.3f} -> end {measures[-1].mean():.3f}; "
-          f"successes at the end: {int(np.asarray(final.metrics['success']).sum())}/{num_envs}")
+    print(
+        f"{task:<12} engine={env.engine:<3} {num_envs} envs x {steps} steps in {elapsed:5.1f} s (with compile); "
+        f"evaluation measure: start {measures[0].mean():.3f} -> end {measures[-1].mean():.3f}; "
+        f"successes at the end: {int(np.asarray(final.metrics['success']).sum())}/{num_envs}"
+    )
 
 
 def main() -> None:

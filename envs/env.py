@@ -18,7 +18,7 @@ from mujoco import mjx
 
 from envs import dclaw, physics
 from envs.render import choose_renderer, make_renderer
-from envs.scene import FAST, PhysicsOptions, build_model
+from envs.scene import FAST, PhysicsOptions, build_model, check_contacts
 from envs.task import Task
 
 
@@ -61,6 +61,9 @@ class EnvConfig:
     image_size: side of the square `pixels` observation (16, 32 or 64), or None for no pixels.
     supersample: rays per pixel side, box-filtered (4: 128x128 rays for 32x32, as the authors did).
     renderer: "xla", "tiles" or "auto" (the tiles on a GPU where they fit, see `envs.render.choose_renderer`).
+    contacts: the model version, "claw" (the fingers collide with each other and the arena too) or
+        "object" (the fingers touch only the object, as every run made before the claw collided); see
+        `envs.scene.CONTACT_SETS`.
     """
 
     physics: str = "auto"
@@ -70,8 +73,10 @@ class EnvConfig:
     image_size: int | None = 32
     supersample: int = 4
     renderer: str = "auto"
+    contacts: str = "claw"
 
     def __post_init__(self):
+        check_contacts(self.contacts)
         physics.choose_engine(self.physics, self.num_envs, "cpu")  # validates the name
         choose_renderer(self.renderer, 32, 4, "cpu")  # validates the name
         if self.num_envs < 1:
@@ -89,7 +94,7 @@ class Env:
 
     def __init__(self, task: Task, config: EnvConfig = EnvConfig()):
         self.task, self.config = task, config
-        self.mj_model = build_model(task.scene, config.options)
+        self.mj_model = build_model(task.scene, config.options, config.contacts)
         self.engine, self._physics = physics.make_physics(
             self.mj_model, config.options.substeps, config.physics, config.num_envs, config.num_threads
         )
@@ -101,8 +106,9 @@ class Env:
         self._render, self.renderer = None, None
         if config.image_size is not None:
             self.renderer = choose_renderer(config.renderer, config.image_size, config.supersample)
-            self._render = make_renderer(self.mj_model, task.camera, config.image_size, config.supersample,
-                                         impl=self.renderer)
+            self._render = make_renderer(
+                self.mj_model, task.camera, config.image_size, config.supersample, impl=self.renderer
+            )
 
     @property
     def name(self) -> str:
@@ -117,8 +123,7 @@ class Env:
         object_state = jnp.asarray(object_state, jnp.float32)
         if object_state.shape != (self.task.object_state_size,):
             raise ValueError(
-                f"{self.name}: object_state must have shape ({self.task.object_state_size},), "
-                f"got {object_state.shape}"
+                f"{self.name}: object_state must have shape ({self.task.object_state_size},), got {object_state.shape}"
             )
         qpos = jnp.concatenate([jnp.asarray(dclaw.RESET_POSE), self.task.object_qpos(object_state)])
         qvel = jnp.zeros(self.mj_model.nv, jnp.float32)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.scene import SceneSpec, claw_object_pairs, prong_names, three_prongs
+from envs.scene import SceneSpec, claw_object_pairs, fingertip_pairs, prong_names, three_prongs
 from envs.task import Camera, Task, angle_distance
 
 GOAL = np.array([0.0, 0.0, -math.pi / 2], np.float32)
@@ -62,6 +62,10 @@ SCENE = SceneSpec(
     pairs=claw_object_pairs(PRONGS)
     + tuple((prong, "floor") for prong in PRONGS)
     + tuple((tip, wall) for tip in PRONG_TIPS for wall in WALLS),
+    # The fingertips hit the walls' boxes: the walls' planes are infinite, and a finger can reach
+    # over a wall. The floor has no finger pairs: a straight finger, the lowest a tip goes, ends
+    # 0.25 mm above it.
+    obstacle_pairs=fingertip_pairs(tuple(f"{wall}_box" for wall in WALLS)),
 )
 
 

@@ -42,8 +42,9 @@ def _read_rgb(path: Path, size: int) -> np.ndarray:
             image.load()
             bands = image.getbands()
             if len(bands) != 3:
-                raise GoalImageError(f"{path}: {len(bands)} channel(s) ({image.mode}), expected 3 (RGB); "
-                                     "convert it to RGB")
+                raise GoalImageError(
+                    f"{path}: {len(bands)} channel(s) ({image.mode}), expected 3 (RGB); convert it to RGB"
+                )
             image = image.convert("RGB")
     except (UnidentifiedImageError, OSError, SyntaxError) as error:
         raise GoalImageError(f"{path}: unreadable or corrupt image ({error})") from None
@@ -95,8 +96,9 @@ def _goal_or_default(task: Task, goal: np.ndarray | None) -> np.ndarray:
     """`goal` as a float32 object state (the task's goal when None), its shape checked."""
     goal = task.goal if goal is None else np.asarray(goal, np.float32)
     if goal.shape != (task.object_state_size,):
-        raise ValueError(f"{task.name}: a goal is an object state of shape ({task.object_state_size},), "
-                         f"got {goal.shape}")
+        raise ValueError(
+            f"{task.name}: a goal is an object state of shape ({task.object_state_size},), got {goal.shape}"
+        )
     return goal
 
 
@@ -152,8 +154,9 @@ def goal_states(env: Env, key: jax.Array, n: int, goal: np.ndarray | None = None
         if kept_count >= n:
             chosen = np.asarray(jax.random.choice(key_pick, kept_count, (n,), replace=False))
             return jax.tree.map(operator.itemgetter(chosen), jax.tree.map(lambda *xs: jnp.concatenate(xs), *kept))
-    raise RuntimeError(f"{env.name}: only {kept_count} examples near goal {goal.tolist()} "
-                       f"in {batches * rollouts * DECISIONS} states")
+    raise RuntimeError(
+        f"{env.name}: only {kept_count} examples near goal {goal.tolist()} in {batches * rollouts * DECISIONS} states"
+    )
 
 
 def random_states(env: Env, key: jax.Array, n: int, per_rollout: int = 1) -> State:
@@ -178,8 +181,10 @@ def observation_batch(states: State, pixel_env: Env) -> dict[str, np.ndarray]:
     """What a learner sees of a batch of states: pixels (rendered by `pixel_env`), claw_qpos,
     last_action, and state_obs for the state-observation ablation."""
     pixels = jax.jit(jax.vmap(pixel_env.render))(states.physics.qpos)
-    return {name: np.asarray(x) for name, x in
-            {"pixels": pixels, **states.obs, "state_obs": states.metrics["state_obs"]}.items()}
+    return {
+        name: np.asarray(x)
+        for name, x in {"pixels": pixels, **states.obs, "state_obs": states.metrics["state_obs"]}.items()
+    }
 
 
 def _envs(task: str, overrides: dict) -> tuple[Env, Env]:
@@ -228,8 +233,10 @@ def load_examples(path: str | Path, task: str, image_size: int = 32) -> dict[str
     problems = [f"missing {name}" for name in expected if name not in examples]
     for name, (shape, dtype) in expected.items():
         if name in examples and (examples[name].shape[1:] != shape or examples[name].dtype != dtype):
-            problems.append(f"{name} is {examples[name].dtype}{list(examples[name].shape)}, "
-                            f"expected {np.dtype(dtype)}[n, {', '.join(map(str, shape))}]")
+            problems.append(
+                f"{name} is {examples[name].dtype}{list(examples[name].shape)}, "
+                f"expected {np.dtype(dtype)}[n, {', '.join(map(str, shape))}]"
+            )
     counts = {len(examples[name]) for name in expected if name in examples}
     if len(counts) > 1:
         problems.append(f"the arrays hold different numbers of examples: {sorted(counts)}")

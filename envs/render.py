@@ -33,9 +33,16 @@ import mujoco
 import numpy as np
 
 # Plain ints: comparing a jax array with a mujoco enum member gives a Python bool, not an array.
-PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX = (int(t) for t in (
-    mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
-    mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX))
+PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX = (
+    int(t)
+    for t in (
+        mujoco.mjtGeom.mjGEOM_PLANE,
+        mujoco.mjtGeom.mjGEOM_SPHERE,
+        mujoco.mjtGeom.mjGEOM_CAPSULE,
+        mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+        mujoco.mjtGeom.mjGEOM_BOX,
+    )
+)
 RENDERED_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX)
 
 LIGHT_DIRECTION = (0.3, -0.4, 1.0)  # towards the light, world frame; normalized below
@@ -63,10 +70,10 @@ class Camera:
 
         Same as ``mjv_updateCamera`` for a free camera, averaged over the two stereo eyes."""
         azimuth, elevation = np.deg2rad(self.azimuth), np.deg2rad(self.elevation)
-        forward = np.array([np.cos(elevation) * np.cos(azimuth),
-                            np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
-        up = np.array([-np.sin(elevation) * np.cos(azimuth),
-                       -np.sin(elevation) * np.sin(azimuth), np.cos(elevation)])
+        forward = np.array(
+            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        )
+        up = np.array([-np.sin(elevation) * np.cos(azimuth), -np.sin(elevation) * np.sin(azimuth), np.cos(elevation)])
         position = np.asarray(self.lookat, dtype=np.float64) - self.distance * forward
         return position, forward, up, np.cross(forward, up)
 
@@ -103,16 +110,27 @@ def _visible_geoms(mj_model: mujoco.MjModel) -> list[_Geoms]:
     visible = alpha > 0
     unsupported = visible & ~np.isin(mj_model.geom_type, RENDERED_TYPES)
     if unsupported.any():
-        names = [f"{mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) or f'#{i}'}"
-                 f" ({mujoco.mjtGeom(mj_model.geom_type[i]).name})" for i in np.flatnonzero(unsupported)]
-        raise ValueError("the renderer draws only planes, spheres, capsules, ellipsoids and boxes; "
-                         f"make these geoms invisible (rgba alpha 0) or change them: {', '.join(names)}")
+        names = [
+            f"{mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) or f'#{i}'}"
+            f" ({mujoco.mjtGeom(mj_model.geom_type[i]).name})"
+            for i in np.flatnonzero(unsupported)
+        ]
+        raise ValueError(
+            "the renderer draws only planes, spheres, capsules, ellipsoids and boxes; "
+            f"make these geoms invisible (rgba alpha 0) or change them: {', '.join(names)}"
+        )
     groups = []
     for geom_type in RENDERED_TYPES:
         ids = np.flatnonzero(visible & (mj_model.geom_type == geom_type))
         if ids.size:
-            groups.append(_Geoms(geom_type, ids, mj_model.geom_size[ids].astype(np.float32),
-                                 mj_model.geom_rgba[ids, :3].astype(np.float32)))
+            groups.append(
+                _Geoms(
+                    geom_type,
+                    ids,
+                    mj_model.geom_size[ids].astype(np.float32),
+                    mj_model.geom_rgba[ids, :3].astype(np.float32),
+                )
+            )
     if not groups:
         raise ValueError("the model has no visible geom to render")
     return groups
@@ -172,8 +190,7 @@ def _plane_entry(m, rotation, size, d):
 def _sphere_entry(m, rotation, size, d):
     radius_squared = size[..., 0] ** 2
     m_cross_d = _cross(m, d)
-    return _ball_entry(1.0, _dot(m, d), _dot(m_cross_d, m_cross_d), _dot(m, m) - radius_squared,
-                       radius_squared)
+    return _ball_entry(1.0, _dot(m, d), _dot(m_cross_d, m_cross_d), _dot(m, m) - radius_squared, radius_squared)
 
 
 def _ellipsoid_entry(m, rotation, size, d):
@@ -194,14 +211,24 @@ def _capsule_entry(m, rotation, size, d):
     along = _dot(m, axis)
     offset = tuple(m_i - along * u_i for m_i, u_i in zip(m, axis, strict=True))
     d_along = _dot(d, axis)
-    side = _ball_entry(1 - d_along * d_along, _dot(offset, d), _dot(_cross(axis, offset), d) ** 2,
-                       _dot(offset, offset) - radius_squared, radius_squared)
+    side = _ball_entry(
+        1 - d_along * d_along,
+        _dot(offset, d),
+        _dot(_cross(axis, offset), d) ** 2,
+        _dot(offset, offset) - radius_squared,
+        radius_squared,
+    )
     height = jnp.where(jnp.isfinite(side), along + side * d_along, along)
     end = jnp.where(height > 0, half_length, -half_length)
     to_end = tuple(m_i - end * u_i for m_i, u_i in zip(m, axis, strict=True))
     to_end_cross_d = _cross(to_end, d)
-    cap = _ball_entry(1.0, _dot(to_end, d), _dot(to_end_cross_d, to_end_cross_d),
-                      _dot(to_end, to_end) - radius_squared, radius_squared)
+    cap = _ball_entry(
+        1.0,
+        _dot(to_end, d),
+        _dot(to_end_cross_d, to_end_cross_d),
+        _dot(to_end, to_end) - radius_squared,
+        radius_squared,
+    )
     return jnp.minimum(jnp.where(jnp.abs(height) <= half_length, side, jnp.inf), cap)
 
 
@@ -241,8 +268,10 @@ def _box_normal(q, size):
 def _surface_normal(point: Vec, segment, curvature, constant) -> Vec:
     """The unnormalized outward normal at a geom-frame surface point of a non-box geom, from its
     ``_normal_coefficients`` (segment, curvature and constant, each a Vec)."""
-    return tuple((q - jnp.clip(q, -half, half)) * k + c
-                 for q, half, k, c in zip(point, segment, curvature, constant, strict=True))
+    return tuple(
+        (q - jnp.clip(q, -half, half)) * k + c
+        for q, half, k, c in zip(point, segment, curvature, constant, strict=True)
+    )
 
 
 def _brightness(normal: Vec, light: Vec, point: Vec, checkered) -> jax.Array:
@@ -257,8 +286,13 @@ def _brightness(normal: Vec, light: Vec, point: Vec, checkered) -> jax.Array:
     return jnp.where(dark, CHECKER_DARKENING * brightness, brightness)
 
 
-_ENTRY = {PLANE: _plane_entry, SPHERE: _sphere_entry, CAPSULE: _capsule_entry,
-          ELLIPSOID: _ellipsoid_entry, BOX: _box_entry}
+_ENTRY = {
+    PLANE: _plane_entry,
+    SPHERE: _sphere_entry,
+    CAPSULE: _capsule_entry,
+    ELLIPSOID: _ellipsoid_entry,
+    BOX: _box_entry,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,8 +309,10 @@ def _pose_scene(groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray) 
     geom_xmat = jnp.reshape(geom_xmat, (-1, 3, 3))
     positions = [geom_xpos[g.ids] for g in groups]
     rotations = [geom_xmat[g.ids] for g in groups]
-    cameras = [_into_frame(_rows(r), tuple(origin[i] - x[:, i] for i in range(3)))
-               for x, r in zip(positions, rotations, strict=True)]
+    cameras = [
+        _into_frame(_rows(r), tuple(origin[i] - x[:, i] for i in range(3)))
+        for x, r in zip(positions, rotations, strict=True)
+    ]
     return _Scene(positions, rotations, cameras)
 
 
@@ -285,9 +321,13 @@ def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, o
     miss, and the index (r,) of the hit geom among all groups' geoms."""
     rays = tuple(d[None, :] for d in directions)
     distances = jnp.concatenate(
-        [_ENTRY[g.geom_type](tuple(origin[i] - x[:, i, None] for i in range(3)), _rows(r[:, None]),
-                             g.size[:, None], rays)
-         for g, x, r in zip(groups, scene.positions, scene.rotations, strict=True)])
+        [
+            _ENTRY[g.geom_type](
+                tuple(origin[i] - x[:, i, None] for i in range(3)), _rows(r[:, None]), g.size[:, None], rays
+            )
+            for g, x, r in zip(groups, scene.positions, scene.rotations, strict=True)
+        ]
+    )
     nearest = jnp.argmin(distances, axis=0)
     if jax.default_backend() == "cpu":  # XLA:CPU: reading the minimum back is 3x faster than a min
         return jnp.take_along_axis(distances, nearest[None], axis=0)[0], nearest
@@ -303,8 +343,14 @@ def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, c
     cameras = jnp.stack([jnp.concatenate(c) for c in zip(*scene.cameras, strict=True)], -1)
     lights = jnp.stack(_into_frame(_rows(rotations), tuple(_light_direction())), -1)
     posed = jnp.concatenate([rotations.reshape(-1, 9), cameras, lights], -1)
-    fixed = np.concatenate([np.concatenate([g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type),
-                                            _normal_coefficients(g.geom_type, g.size)], -1) for g in groups])
+    fixed = np.concatenate(
+        [
+            np.concatenate(
+                [g.size, g.rgb, np.full((g.ids.size, 1), g.geom_type), _normal_coefficients(g.geom_type, g.size)], -1
+            )
+            for g in groups
+        ]
+    )
     # jnp.take, not indexing: XLA:CPU runs the batched gather that vmap makes of it 6x faster.
     posed, fixed = (jnp.take(table, nearest, axis=0, mode="clip") for table in (posed, jnp.asarray(fixed)))
     rotation, camera, local_light = posed[:, :9].reshape(-1, 3, 3), posed[:, 9:12].T, posed[:, 12:].T
@@ -338,12 +384,16 @@ def _subset(groups: list[_Geoms], keep: np.ndarray) -> list[_Geoms]:
     return [_Geoms(g.geom_type, g.ids[k], g.size[k], g.rgb[k]) for g, k in parts if k.any()]
 
 
-def _cast_groups(groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray, directions: np.ndarray,
-                 checker_floor: bool):
+def _cast_groups(
+    groups: list[_Geoms], geom_xpos, geom_xmat, origin: np.ndarray, directions: np.ndarray, checker_floor: bool
+):
     """Distance (r,), geom id (r,) and linear rgb (r, 3) of the nearest of ``groups`` along each ray."""
     if not groups:
-        return (jnp.full(directions.shape[1], jnp.inf), jnp.full(directions.shape[1], -1, jnp.int32),
-                jnp.broadcast_to(np.asarray(BACKGROUND_RGB, np.float32), (directions.shape[1], 3)))
+        return (
+            jnp.full(directions.shape[1], jnp.inf),
+            jnp.full(directions.shape[1], -1, jnp.int32),
+            jnp.broadcast_to(np.asarray(BACKGROUND_RGB, np.float32), (directions.shape[1], 3)),
+        )
     scene = _pose_scene(groups, geom_xpos, geom_xmat, origin)
     distance, nearest = _nearest_hits(groups, scene, directions, origin)
     geom_ids = jnp.asarray(np.concatenate([g.ids for g in groups]), jnp.int32)
@@ -373,11 +423,16 @@ def _prepare_rays(mj_model: mujoco.MjModel, camera: Camera, resolution: int, che
     welded = mj_model.body_weldid[mj_model.geom_bodyid] == 0
     model_pose = mujoco.MjData(mj_model)
     mujoco.mj_kinematics(mj_model, model_pose)
-    cast_static = functools.partial(_cast_groups, _subset(groups, welded), origin=origin, directions=directions,
-                                    checker_floor=checker_floor)
+    cast_static = functools.partial(
+        _cast_groups, _subset(groups, welded), origin=origin, directions=directions, checker_floor=checker_floor
+    )
     with jax.ensure_compile_time_eval():
-        static_hits = [np.asarray(x) for x in jax.jit(cast_static)(
-            model_pose.geom_xpos.astype(np.float32), model_pose.geom_xmat.astype(np.float32))]
+        static_hits = [
+            np.asarray(x)
+            for x in jax.jit(cast_static)(
+                model_pose.geom_xpos.astype(np.float32), model_pose.geom_xmat.astype(np.float32)
+            )
+        ]
     return _Rays(origin, directions, _subset(groups, ~welded), *static_hits)
 
 
@@ -388,11 +443,15 @@ def _make_caster(mj_model: mujoco.MjModel, camera: Camera, resolution: int, chec
     rays = _prepare_rays(mj_model, camera, resolution, checker_floor)
 
     def cast(geom_xpos: jax.Array, geom_xmat: jax.Array):
-        distance, geom_id, rgb = _cast_groups(rays.moving, geom_xpos, geom_xmat, rays.origin, rays.directions,
-                                              checker_floor)
+        distance, geom_id, rgb = _cast_groups(
+            rays.moving, geom_xpos, geom_xmat, rays.origin, rays.directions, checker_floor
+        )
         nearer = rays.static_distance < distance
-        return (jnp.where(nearer, rays.static_distance, distance), jnp.where(nearer, rays.static_id, geom_id),
-                jnp.where(nearer[:, None], rays.static_rgb, rgb))
+        return (
+            jnp.where(nearer, rays.static_distance, distance),
+            jnp.where(nearer, rays.static_id, geom_id),
+            jnp.where(nearer[:, None], rays.static_rgb, rgb),
+        )
 
     return cast
 
@@ -418,8 +477,14 @@ def choose_renderer(impl: str, size: int, supersample: int, platform: str | None
     return "tiles" if on_gpu and render_tiles.supports(size, supersample) else "xla"
 
 
-def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supersample: int = 4,
-                  checker_floor: bool = True, impl: str = "auto") -> Callable[[jax.Array, jax.Array], jax.Array]:
+def make_renderer(
+    mj_model: mujoco.MjModel,
+    camera: Camera,
+    size: int = 32,
+    supersample: int = 4,
+    checker_floor: bool = True,
+    impl: str = "auto",
+) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Builds ``render(geom_xpos f32[ngeom, 3], geom_xmat f32[ngeom, 3, 3] or [ngeom, 9]) ->
     uint8[size, size, 3]``, a pure function (jit, vmap and scan it freely).
 
@@ -443,8 +508,9 @@ def make_renderer(mj_model: mujoco.MjModel, camera: Camera, size: int = 32, supe
     return render
 
 
-def make_depth_and_ids(mj_model: mujoco.MjModel, camera: Camera,
-                       size: int = 32) -> Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]:
+def make_depth_and_ids(
+    mj_model: mujoco.MjModel, camera: Camera, size: int = 32
+) -> Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]:
     """Builds ``hits(geom_xpos, geom_xmat) -> (geom_id int32[size, size], distance f32[size, size])``
     for the ray through each pixel's centre (the rays of ``camera_rays(camera, size)``): the id of
     the nearest visible geom and the distance to it from the camera, -1 and inf on a miss. This is

@@ -47,15 +47,23 @@ def dclaw_like_scene() -> mujoco.MjModel:
     hinges then the object's free joint."""
     fingers = "".join(
         _FINGER.format(i=i, x=0.05 * np.cos(yaw), y=0.05 * np.sin(yaw), yaw=yaw)
-        for i, yaw in enumerate(np.deg2rad([0.0, 120.0, 240.0])))
-    walls = "".join(_WALL.format(x=x, y=y, sx=sx, sy=sy) for x, y, sx, sy in
-                    [(0.15, 0, 0.005, 0.155), (-0.15, 0, 0.005, 0.155),
-                     (0, 0.15, 0.155, 0.005), (0, -0.15, 0.155, 0.005)])
+        for i, yaw in enumerate(np.deg2rad([0.0, 120.0, 240.0]))
+    )
+    walls = "".join(
+        _WALL.format(x=x, y=y, sx=sx, sy=sy)
+        for x, y, sx, sy in [
+            (0.15, 0, 0.005, 0.155),
+            (-0.15, 0, 0.005, 0.155),
+            (0, 0.15, 0.155, 0.005),
+            (0, -0.15, 0.155, 0.005),
+        ]
+    )
     prong_colours = ["0.9 0.15 0.1 1", "0.1 0.8 0.2 1", "0.15 0.3 0.9 1"]
     prongs = "".join(
         f'<geom type="capsule" size="0.015 0.03" pos="{0.035 * np.cos(a):.4f} {0.035 * np.sin(a):.4f} 0"'
         f' euler="{np.pi / 2:.4f} 0 {a + np.pi / 2:.4f}" rgba="{rgba}"/>'
-        for a, rgba in zip(np.deg2rad([0.0, 120.0, 240.0]), prong_colours, strict=True))
+        for a, rgba in zip(np.deg2rad([0.0, 120.0, 240.0]), prong_colours, strict=True)
+    )
     xml = f"""
 <mujoco model="dclaw_like_primitives">
   <compiler angle="radian"/>
@@ -97,10 +105,10 @@ def random_qpos(rng: np.random.Generator, mj_model: mujoco.MjModel) -> np.ndarra
             qpos[start] = rng.uniform(low, high) if limited else qpos[start] + rng.normal(scale=0.5)
         else:
             if kind == mujoco.mjtJoint.mjJNT_FREE:  # up, not down: above a floor, it stays in sight
-                qpos[start:start + 3] += (*rng.normal(scale=0.05, size=2), rng.uniform(0, 0.08))
+                qpos[start : start + 3] += (*rng.normal(scale=0.05, size=2), rng.uniform(0, 0.08))
                 start += 3
             quaternion = rng.normal(size=4)
-            qpos[start:start + 4] = quaternion / np.linalg.norm(quaternion)
+            qpos[start : start + 4] = quaternion / np.linalg.norm(quaternion)
     return qpos
 
 
@@ -126,14 +134,30 @@ def _mj_multiray(mj_model, mj_data, origin, directions):
     geom_id = np.zeros(len(directions), np.int32)
     distance = np.zeros(len(directions))
     normal = np.zeros(directions.size)
-    mujoco.mj_multiRay(mj_model, mj_data, origin, directions.ravel(), None, True, -1, geom_id, distance,
-                       normal, len(directions), mujoco.mjMAXVAL)
+    mujoco.mj_multiRay(
+        mj_model,
+        mj_data,
+        origin,
+        directions.ravel(),
+        None,
+        True,
+        -1,
+        geom_id,
+        distance,
+        normal,
+        len(directions),
+        mujoco.mjMAXVAL,
+    )
     return geom_id, distance, np.abs(np.sum(normal.reshape(-1, 3) * directions, axis=-1))
 
 
-def random_geom_poses(mj_model: mujoco.MjModel, n_states: int, seed: int = 0,
-                      sample_qpos: Callable[[np.random.Generator], np.ndarray] | None = None,
-                      visit: Callable[[mujoco.MjData], None] = lambda mj_data: None) -> tuple[np.ndarray, np.ndarray]:
+def random_geom_poses(
+    mj_model: mujoco.MjModel,
+    n_states: int,
+    seed: int = 0,
+    sample_qpos: Callable[[np.random.Generator], np.ndarray] | None = None,
+    visit: Callable[[mujoco.MjData], None] = lambda mj_data: None,
+) -> tuple[np.ndarray, np.ndarray]:
     """float32 (geom_xpos [n, ngeom, 3], geom_xmat [n, ngeom, 3, 3]) of ``n_states`` states drawn by
     ``sample_qpos`` (default ``random_qpos``), by MuJoCo C's kinematics; ``visit`` sees each
     state's MjData."""
@@ -149,9 +173,15 @@ def random_geom_poses(mj_model: mujoco.MjModel, n_states: int, seed: int = 0,
     return tuple(np.stack(x) for x in zip(*poses, strict=True))
 
 
-def tiles_agreement(mj_model: mujoco.MjModel, camera: Camera,
-                    sample_qpos: Callable[[np.random.Generator], np.ndarray], n_states: int = 100,
-                    size: int = 32, supersample: int = 4, seed: int = 0) -> dict:
+def tiles_agreement(
+    mj_model: mujoco.MjModel,
+    camera: Camera,
+    sample_qpos: Callable[[np.random.Generator], np.ndarray],
+    n_states: int = 100,
+    size: int = 32,
+    supersample: int = 4,
+    seed: int = 0,
+) -> dict:
     """Renders ``n_states`` random states with the tile kernel and with the XLA caster (on the
     default device: the kernel compiled where there is a GPU, interpreted elsewhere) and compares
     the images: the largest difference of a channel, the share of pixels that differ at all, and
@@ -176,9 +206,14 @@ def tiles_agreement(mj_model: mujoco.MjModel, camera: Camera,
     }
 
 
-def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
-                     sample_qpos: Callable[[np.random.Generator], np.ndarray], n_states: int = 100,
-                     size: int = 32, seed: int = 0) -> dict:
+def mj_ray_agreement(
+    mj_model: mujoco.MjModel,
+    camera: Camera,
+    sample_qpos: Callable[[np.random.Generator], np.ndarray],
+    n_states: int = 100,
+    size: int = 32,
+    seed: int = 0,
+) -> dict:
     """Casts each pixel's central ray in ``n_states`` random states, with ``mj_multiRay``
     (float64, all geom groups, static geoms included, no body excluded) and with our renderer's
     ``make_depth_and_ids``, and compares the hit geoms and distances.
@@ -191,7 +226,10 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
     directions = directions.reshape(-1, 3)
     references = []
     geom_xpos, geom_xmat = random_geom_poses(
-        mj_model, n_states, seed, sample_qpos,
+        mj_model,
+        n_states,
+        seed,
+        sample_qpos,
         lambda data: references.append(_mj_multiray(mj_model, data, origin, directions)),
     )
     reference_ids, reference_distances, cosines = (np.stack(x) for x in zip(*references, strict=True))
@@ -216,13 +254,20 @@ def mj_ray_agreement(mj_model: mujoco.MjModel, camera: Camera,
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", default="envs.render_check:dclaw_like",
-                        help="a task name, or MODULE:FUNCTION returning (MjModel, Camera)")
+    parser.add_argument(
+        "--scene",
+        default="envs.render_check:dclaw_like",
+        help="a task name, or MODULE:FUNCTION returning (MjModel, Camera)",
+    )
     parser.add_argument("--states", type=int, default=100)
     parser.add_argument("--size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tiles", type=int, metavar="SUPERSAMPLE",
-                        help="instead: the tile kernel against the XLA caster at this many rays per pixel side")
+    parser.add_argument(
+        "--tiles",
+        type=int,
+        metavar="SUPERSAMPLE",
+        help="instead: the tile kernel against the XLA caster at this many rays per pixel side",
+    )
     args = parser.parse_args()
     mj_model, camera = load_scene(args.scene)
     sample = lambda rng: random_qpos(rng, mj_model)  # noqa: E731

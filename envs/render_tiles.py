@@ -89,16 +89,22 @@ class _Pose(NamedTuple):
     @classmethod
     def read(cls, parameters_ref, g: int) -> _Pose:
         t = [parameters_ref[g * _PER_GEOM + k] for k in range(_PER_GEOM)]
-        return cls(tuple(t[:3]), tuple(tuple(t[3 + 3 * j + i] for i in range(3)) for j in range(3)),
-                   tuple(t[12:15]), tuple(t[15:18]))
+        return cls(
+            tuple(t[:3]),
+            tuple(tuple(t[3 + 3 * j + i] for i in range(3)) for j in range(3)),
+            tuple(t[12:15]),
+            tuple(t[15:18]),
+        )
 
 
 def _geoms(groups: list[r._Geoms]) -> list[_Geom]:
     geoms = []
     for g in groups:
         coefficients = r._normal_coefficients(g.geom_type, g.size)
-        geoms += [_Geom(g.geom_type, g.size[k], g.rgb[k], tuple(tuple(coefficients[k, 3 * i:3 * i + 3])
-                                                                 for i in range(3))) for k in range(g.ids.size)]
+        geoms += [
+            _Geom(g.geom_type, g.size[k], g.rgb[k], tuple(tuple(coefficients[k, 3 * i : 3 * i + 3]) for i in range(3)))
+            for k in range(g.ids.size)
+        ]
     return geoms
 
 
@@ -129,8 +135,10 @@ class TiledScene:
 
     def __init__(self, mj_model: mujoco.MjModel, camera: r.Camera, size: int, supersample: int, checker_floor: bool):
         if not supports(size, supersample):
-            raise ValueError(f"the tile kernel needs supersample to divide {TILE_SIDE_RAYS} and the image size to be a "
-                             f"multiple of {TILE_SIDE_RAYS} // supersample; got size {size}, supersample {supersample}")
+            raise ValueError(
+                f"the tile kernel needs supersample to divide {TILE_SIDE_RAYS} and the image size to be a "
+                f"multiple of {TILE_SIDE_RAYS} // supersample; got size {size}, supersample {supersample}"
+            )
         self.size, self.supersample, self.checker_floor = size, supersample, checker_floor
         rays = r._prepare_rays(mj_model, camera, size * supersample, checker_floor)
         self.origin, self.moving, self.geoms = rays.origin, rays.moving, _geoms(rays.moving)
@@ -150,8 +158,11 @@ class TiledScene:
             self._kernel,
             out_shape=[jax.ShapeDtypeStruct((self.tiles, pixels), jnp.float32)] * 3,
             grid=(self.tiles,),
-            in_specs=[pl.BlockSpec((self.parameters_width,), lambda t: (0,)),
-                      pl.BlockSpec((1, self.geoms_width), lambda t: (t, 0))] + [per_tile] * 7,
+            in_specs=[
+                pl.BlockSpec((self.parameters_width,), lambda t: (0,)),
+                pl.BlockSpec((1, self.geoms_width), lambda t: (t, 0)),
+            ]
+            + [per_tile] * 7,
             out_specs=[pl.BlockSpec((1, pixels), lambda t: (t, 0))] * 3,
             interpret=jax.default_backend() != "gpu",
         )
@@ -176,8 +187,19 @@ class TiledScene:
         meets = meets | (distance <= self.bound)[:, None] | self.unbounded[:, None]
         return parameters, jnp.pad(meets.T.astype(jnp.int32), ((0, 0), (0, self.geoms_width - len(self.geoms))))
 
-    def _kernel(self, parameters_ref, meets_ref, dx_ref, dy_ref, dz_ref, static_distance_ref, red_ref, green_ref,
-                blue_ref, *out_refs):
+    def _kernel(
+        self,
+        parameters_ref,
+        meets_ref,
+        dx_ref,
+        dy_ref,
+        dz_ref,
+        static_distance_ref,
+        red_ref,
+        green_ref,
+        blue_ref,
+        *out_refs,
+    ):
         """One tile: the nearest hit among the static hit and the moving geoms its cone meets, shaded
         and box-filtered. A geom's per-frame terms are read only where the tile meets it."""
         d = (dx_ref[0], dy_ref[0], dz_ref[0])
@@ -194,12 +216,14 @@ class TiledScene:
             out_ref[0] = jnp.mean(channel, axis=0)
 
     def render(self, geom_xpos: jax.Array, geom_xmat: jax.Array) -> jax.Array:
-        channels = self.cast_tiles(*self.frame_inputs(geom_xpos, geom_xmat), *self.constants) if self.geoms \
+        channels = (
+            self.cast_tiles(*self.frame_inputs(geom_xpos, geom_xmat), *self.constants)
+            if self.geoms
             else self.background
+        )
         return r._quantize(jnp.stack([_from_tiles(c, self.size, self.supersample) for c in channels], -1))
 
 
-def make_tiled_renderer(mj_model: mujoco.MjModel, camera: r.Camera, size: int, supersample: int,
-                        checker_floor: bool):
+def make_tiled_renderer(mj_model: mujoco.MjModel, camera: r.Camera, size: int, supersample: int, checker_floor: bool):
     """``render(geom_xpos, geom_xmat) -> uint8[size, size, 3]`` like ``envs.render.make_renderer``."""
     return TiledScene(mj_model, camera, size, supersample, checker_floor).render

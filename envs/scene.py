@@ -48,12 +48,39 @@ FAST = PhysicsOptions(timestep=0.0025, substeps=40, iterations=8, ls_iterations=
 
 @dataclasses.dataclass(frozen=True)
 class SceneSpec:
-    """What a task adds to the claw: bodies in the world, and the geom pairs that may touch."""
+    """What a task adds to the claw: bodies in the world, and the geom pairs that may touch.
+
+    `pairs` are the object's: the fingers against it, and it against the world. `obstacle_pairs`
+    are the fingers against the world's fixed geoms they can reach (walls, bead stops).
+    """
 
     mount_pos: tuple[float, float, float]
     mount_yaw: float
     world_xml: str
     pairs: tuple[tuple[str, str], ...]
+    obstacle_pairs: tuple[tuple[str, str], ...] = ()
+
+
+# Which contacts a model has, the model versions that results name (`EnvConfig.contacts`):
+# - "claw": the claw collides like the real one: its fingers also collide with each other and with
+#   the walls and bead stops, as in the authors' model, where the floor, the walls and the object
+#   collide with everything (facts sections 2.2, 2.3).
+# - "object": the fingers touch the task's object only and pass through each other and the arena;
+#   the model of every run made before the claw collided, kept so that those runs resume and reproduce.
+CONTACT_SETS = ("claw", "object")
+
+
+def check_contacts(contacts: str) -> None:
+    if contacts not in CONTACT_SETS:
+        raise ValueError(f"unknown contact set {contacts!r}; choose one of {CONTACT_SETS}")
+
+
+def contact_pairs(spec: SceneSpec, contacts: str) -> tuple[tuple[str, str], ...]:
+    """The geom pairs of the contact set `contacts` (see `CONTACT_SETS`)."""
+    check_contacts(contacts)
+    if contacts == "object":
+        return spec.pairs
+    return spec.pairs + dclaw.finger_pairs() + spec.obstacle_pairs
 
 
 PRONG_COLOURS = ("0.85 0.15 0.15 1", "0.15 0.7 0.2 1", "0.15 0.3 0.85 1")  # red, green, blue: the yaw shows
@@ -81,6 +108,11 @@ def claw_object_pairs(object_geoms: tuple[str, ...]) -> tuple[tuple[str, str], .
     return tuple((c, o) for c in dclaw.collision_geoms() for o in object_geoms)
 
 
+def fingertip_pairs(obstacle_geoms: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+    """Each fingertip against each of `obstacle_geoms`: low obstacles that only the tips reach."""
+    return tuple((f"{f}_tip", o) for f in dclaw.FINGERS for o in obstacle_geoms)
+
+
 def scene_xml(spec: SceneSpec, options: PhysicsOptions) -> str:
     claw_body, actuators = dclaw.claw_xml(spec.mount_pos, spec.mount_yaw)
     return f"""
@@ -103,14 +135,18 @@ def scene_xml(spec: SceneSpec, options: PhysicsOptions) -> str:
 </mujoco>"""
 
 
-def build_model(spec: SceneSpec, options: PhysicsOptions) -> mujoco.MjModel:
-    """Compiles the scene; every contact comes from an explicit pair of `spec.pairs`.
+def build_model(spec: SceneSpec, options: PhysicsOptions, contacts: str = "claw") -> mujoco.MjModel:
+    """Compiles the scene; every contact comes from an explicit pair of the contact set `contacts`.
 
     An explicit pair does not inherit its geoms' friction in MuJoCo, so each pair gets the
     element-wise maximum of its two geoms' coefficients, MuJoCo's own rule for contacts it finds.
     """
     mj_spec = mujoco.MjSpec.from_string(scene_xml(spec, options))
-    for a, b in spec.pairs:
+    pairs = contact_pairs(spec, contacts)
+    missing = sorted({name for pair in pairs for name in pair if mj_spec.geom(name) is None})
+    if missing:
+        raise ValueError(f"contact pairs name geoms the scene does not have: {', '.join(missing)}")
+    for a, b in pairs:
         fa, fb = mj_spec.geom(a).friction, mj_spec.geom(b).friction
         slide, torsion, roll = (max(x, y) for x, y in zip(fa, fb))
         mj_spec.add_pair(

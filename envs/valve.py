@@ -31,6 +31,7 @@ SCENE = SceneSpec(
     mount_yaw=0.0,
     world_xml=WORLD,
     pairs=claw_object_pairs((*PRONGS, "valve_hub")),
+    # No finger pairs with the world: the tips stay 4.8 cm above the stand and 9 cm above the floor.
 )
 
 

@@ -18,8 +18,7 @@ def write_video(frames, path: str | Path, fps: float = 10.0, scale: int = 1) -> 
     pixel shown as ``scale x scale``. Returns the path."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
-        raise ValueError(f"expected uint8 frames of shape (T, H, W, 3) with T >= 1, got {frames.dtype} "
-                         f"{frames.shape}")
+        raise ValueError(f"expected uint8 frames of shape (T, H, W, 3) with T >= 1, got {frames.dtype} {frames.shape}")
     path = Path(path)
     frames = upscale(frames, scale)
     if path.suffix.lower() == ".gif":
@@ -29,8 +28,9 @@ def write_video(frames, path: str | Path, fps: float = 10.0, scale: int = 1) -> 
         try:
             import imageio.v3 as iio
         except ImportError as error:
-            raise RuntimeError("writing MP4 needs imageio with ffmpeg: pip install 'imageio[ffmpeg]'; "
-                               "or write a .gif") from error
+            raise RuntimeError(
+                "writing MP4 needs imageio with ffmpeg: pip install 'imageio[ffmpeg]'; or write a .gif"
+            ) from error
         iio.imwrite(path, frames, fps=fps, codec="libx264", macro_block_size=1)
     else:
         raise ValueError(f"{path}: write a .gif or an .mp4")

@@ -48,6 +48,11 @@ ADDED_FIELDS = {
     "iteration.learner.vae.encoder_head": "flatten",
     "iteration.extrinsic_weights": [1.0, 1.0],
     "iteration.rnd_weights": [1.0, 1.0],
+    "iteration.contacts": "object",
+    "iteration.vice_cadence": "cycle",
+    "iteration.reward_obs": "pixels",
+    "iteration.learner.sac.critic_layer_norm": False,
+    "iteration.learner.vice.obs": None,
 }
 
 

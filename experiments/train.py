@@ -92,7 +92,11 @@ def goal_examples(run_dir: Path, config: RunConfig, goal_images: str | None) -> 
     """Success examples for each classifier the method trains, cached in the run directory."""
     c = config.iteration
     method = c.method_spec
-    overrides = {"image_size": c.image_size, "physics": "c" if jax.default_backend() == "cpu" else c.physics}
+    overrides = {
+        "image_size": c.image_size,
+        "physics": "c" if jax.default_backend() == "cpu" else c.physics,
+        "contacts": c.contacts,
+    }
     key = jax.random.key(config.seed + 1_000_003)
 
     def examples(role, name, goal):
@@ -120,7 +124,11 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
     images = cached(
         run_dir / "vae_images.npz",
         lambda: goal_data.make_random_state_images(
-            c.task, jax.random.key(config.seed + 2_000_003), config.vae_images, image_size=c.image_size
+            c.task,
+            jax.random.key(config.seed + 2_000_003),
+            config.vae_images,
+            image_size=c.image_size,
+            contacts=c.contacts,
         ),
     )
     key_init, key_train = jax.random.split(jax.random.key(config.seed + 3_000_017))

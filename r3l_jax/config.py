@@ -129,9 +129,16 @@ class SACConfig:
     target_entropy: float | None = None
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    # LayerNorm after every hidden layer of the Q heads (RLPD, Ball et al. 2023; DroQ, Hiraoka et
+    # al. 2022): beyond the paper, off by default.
+    critic_layer_norm: bool = False
+    # n-step returns (DrQ-v2, Yarats et al. 2021): the critic's target sums the rewards of n steps
+    # of the turn and bootstraps gamma^n later; beyond the paper, 1 (one-step SAC) by default.
+    n_step: int = 1
 
     def __post_init__(self):
-        _check(self, "> 0", "conv_filters", "hidden", "num_critics", "learning_rate", "batch_size", "initial_alpha")
+        positive = ("conv_filters", "hidden", "num_critics", "learning_rate", "batch_size", "initial_alpha", "n_step")
+        _check(self, "> 0", *positive)
         _check(self, "in [0, 1]", "discount")
         _check(self, "in (0, 1]", "tau")
         if self.log_std_min >= self.log_std_max:
@@ -142,6 +149,8 @@ class SACConfig:
 
 @dataclasses.dataclass(frozen=True)
 class VICEConfig:
+    # What the classifier observes; None: `Config.obs` (the authors': its image alone).
+    obs: ObsSpec | None = None
     conv_filters: tuple[int, ...] = (64, 64, 64)
     hidden: tuple[int, ...] = (512, 512)
     learning_rate: float = 1e-4
@@ -248,6 +257,10 @@ class Config:
     @property
     def rnd_obs(self) -> ObsSpec:
         return self.obs if self.rnd.obs is None else self.rnd.obs
+
+    @property
+    def vice_obs(self) -> ObsSpec:
+        return self.obs if self.vice.obs is None else self.vice.obs
 
 
 def tiny(config: Config = Config()) -> Config:

@@ -7,8 +7,9 @@ One call of the cycle, for every seed at once (`jax.vmap`, each device mapping i
         H env steps with that policy, each followed by `updates_per_step` updates of that policy
         (replay sample -> reward from the current classifier / RND / true reward, each divided
         by its running std -> RND predictor step -> SAC step); the turn's H transitions then
-        enter the replay (Algorithm 1, line "D <- D u tau_i")
-    n_VICE steps of each classifier: goal examples against negatives from the policy's replay
+        enter the replay (Algorithm 1, line "D <- D u tau_i"), and n_VICE steps of each
+        classifier follow: goal examples against negatives from the policy's replay
+        (`vice_cadence="cycle"`: once after the last turn instead)
 
 A step's updates read only the replay, never the step's own outcome, so they run while the C
 engine steps the physics on a host thread (`overlap_physics`; the numbers are the same either way).
@@ -27,9 +28,8 @@ from Python, the structure of the authors' loop, which the benchmark measures ag
 
 Deviations from the authors' code (kept as options where they change results): one replay D
 shared by both policies, as Algorithm 1 says (`shared_replay=False`: one pool per policy, VICE
-negatives from the task policy's pool, as the code did); n_VICE steps once per alternation cycle,
-as the issue of this module specifies, where Algorithm 1 trains after every turn and the code
-after every 2000 env steps.
+negatives from the task policy's pool, as the code did); n_VICE classifier steps after every turn
+as Algorithm 1, where the code trained after every 2000 env steps.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from jax.sharding import Mesh
 import envs
 from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
-from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.config import Config, ObsSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
 from r3l_jax.replay import Replay, make_replay
 
 # The authors' frozen VAE per task (latent size, beta): facts section 4.5.
@@ -71,7 +71,16 @@ class IterationConfig:
     # Gradient steps of the acting policy per batched env step; the update-to-data ratio is
     # updates_per_step / num_envs (1, as the authors, for one env).
     updates_per_step: int = 1
-    vice_steps: int = 5  # n_VICE per cycle
+    vice_steps: int = 5  # n_VICE
+    # When the classifiers train n_VICE steps: after every turn, as Algorithm 1 (so every method
+    # trains them as often per env step), or once per alternation cycle (the cadence of runs made
+    # before this setting, which gave a two-policy method half the classifier steps per env step).
+    vice_cadence: Literal["turn", "cycle"] = "turn"
+    # What the VICE classifier and RND read in a method with the frozen VAE: 'pixels' (the
+    # authors') or 'latent', the VAE's latent mean (RND with the joint angles and last action, as it
+    # reads them beside the pixels). Beyond the paper: with 'latent' no update runs a convolution,
+    # and the replay keeps no pixels. A method with no VAE has no latent and reads pixels.
+    reward_obs: Literal["pixels", "latent"] = "pixels"
     # c_ext and c_RND of (the task policy, the second policy): the authors' ext_reward_coeffs and
     # rnd_int_rew_coeffs, all 1. A term the method does not give a policy stays off at any weight.
     extrinsic_weights: tuple[float, float] = (1.0, 1.0)
@@ -80,6 +89,10 @@ class IterationConfig:
     shared_replay: bool = True
     image_size: int = 32
     physics: str = "auto"
+    # The model version (`envs.scene.CONTACT_SETS`): results name it, and a run made with the
+    # fingers touching only the object ("object", every run made before the claw collided) resumes
+    # only as that.
+    contacts: Literal["claw", "object"] = "claw"
     # Which of the task's reset states a reset controller learns toward (`envs.Task.reset_goals`).
     reset_goal: int = 0
     program: Literal["cycle", "step"] = "cycle"
@@ -96,8 +109,13 @@ class IterationConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.vice_steps < 0:
             raise ValueError(f"vice_steps must be >= 0, got {self.vice_steps}")
-        if self.program not in ("cycle", "step"):
-            raise ValueError(f"program must be 'cycle' or 'step', got {self.program!r}")
+        for name, choices in (
+            ("program", ("cycle", "step")),
+            ("vice_cadence", ("turn", "cycle")),
+            ("reward_obs", ("pixels", "latent")),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
         for name in ("extrinsic_weights", "rnd_weights"):
             weights = getattr(self, name)
             if len(weights) != 2 or not all(np.isfinite(w) for w in weights):
@@ -110,6 +128,10 @@ class IterationConfig:
     @property
     def method_spec(self) -> methods.Method:
         return methods.get(self.method)
+
+    @property
+    def rewards_read_latent(self) -> bool:
+        return self.reward_obs == "latent" and self.method_spec.encoder == "vae"
 
 
 PAPER_LEARNER = Config()
@@ -125,8 +147,18 @@ def learner_config(config: IterationConfig, state_dim: int) -> Config:
     """`config.learner` with what each network observes set from the method."""
     method, learner = config.method_spec, config.learner
     obs = pixel_obs_spec(config.image_size) if method.observation == "pixels" else state_obs_spec(state_dim)
-    sac_obs = latent_obs_spec(learner.vae.latent_dim) if method.encoder == "vae" else None
-    return dataclasses.replace(learner, obs=obs, sac=dataclasses.replace(learner.sac, obs=sac_obs))
+    latent = latent_obs_spec(learner.vae.latent_dim)
+    sac_obs = latent if method.encoder == "vae" else None
+    rnd_obs, vice_obs = (
+        (latent, ObsSpec(None, (0, 0, 0), latent.vector_dims[:1])) if config.rewards_read_latent else (None, None)
+    )
+    return dataclasses.replace(
+        learner,
+        obs=obs,
+        sac=dataclasses.replace(learner.sac, obs=sac_obs),
+        rnd=dataclasses.replace(learner.rnd, obs=rnd_obs),
+        vice=dataclasses.replace(learner.vice, obs=vice_obs),
+    )
 
 
 @struct.dataclass
@@ -218,6 +250,7 @@ def make_iteration(
     env = envs.load(
         config.task,
         physics=config.physics,
+        contacts=config.contacts,
         num_envs=seeds_per_device * config.num_envs,
         image_size=config.image_size if method.observation == "pixels" else None,
     )
@@ -236,6 +269,8 @@ def make_iteration(
         if method.encoder == "vae":
             # Stored once at collection, so no SAC update of a VAE method runs a convolution.
             obs["latent"] = vae.encode(networks.vae, vae_state.params, obs["pixels"])
+            if config.rewards_read_latent:
+                del obs["pixels"]  # no learner reads them again
         return obs
 
     def transition(next_env: envs.State, action: jax.Array) -> dict:
@@ -380,6 +415,8 @@ def make_iteration(
             key_goal, key_negative, key_update = jax.random.split(step_key, 3)
             pick = jax.random.randint(key_goal, (batch,), 0, jax.tree.leaves(examples)[0].shape[0])
             positives = jax.tree.map(lambda x, pick=pick: x[pick], examples)
+            if config.rewards_read_latent:
+                positives = {"latent": vae.encode(networks.vae, train.vae.params, positives["pixels"])}
             negatives = replay.sample(replay_of(train, name), key_negative, batch)["obs"]
             policy = getattr(train, name)
             classifier, step_metrics = vice_update(policy.vice, positives, negatives, key_update)
@@ -396,16 +433,25 @@ def make_iteration(
 
     if program == "cycle":
 
+        def train_classifiers(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
+            run, metrics = jax.lax.scan(lambda r, _: vice_step(r, goals), run, None, length=config.vice_steps)
+            return run, _mean_metrics(metrics)
+
         def one_cycle(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-            metrics = {}
+            metrics, vice_metrics = {}, []
             for name, _ in roles:
                 run = begin_turn(run, name)
                 run, turn = jax.lax.scan(lambda r, _, name=name: env_step(r, name), run, None, length=H)
                 metrics.update(_prefixed(name, _mean_metrics(turn)))
                 run = end_turn(run, name)
-            if has_vice:
-                run, vice_metrics = jax.lax.scan(lambda r, _: vice_step(r, goals), run, None, length=config.vice_steps)
-                metrics.update(_mean_metrics(vice_metrics))
+                if has_vice and config.vice_cadence == "turn":
+                    run, turn_vice = train_classifiers(run, goals)
+                    vice_metrics.append(turn_vice)
+            if has_vice and config.vice_cadence == "cycle":
+                run, cycle_vice = train_classifiers(run, goals)
+                vice_metrics.append(cycle_vice)
+            if vice_metrics:
+                metrics.update(_mean_metrics(jax.tree.map(lambda *xs: jnp.stack(xs), *vice_metrics)))
             return run, metrics
 
         cycle = jax.jit(seeds(one_cycle, in_axes=(0, None)), donate_argnums=0)
@@ -422,8 +468,14 @@ def make_iteration(
         compiled_vice = jax.jit(seeds(vice_step, in_axes=(0, None)), donate_argnums=0)
         stacked_mean = jax.jit(lambda ms: jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), axis=0), *ms))
 
+        def train_classifiers(run: RunState, goals: GoalExamples, steps: list) -> RunState:
+            for _ in range(config.vice_steps):
+                run, step_metrics = compiled_vice(run, goals)
+                steps.append(step_metrics)
+            return run
+
         def cycle(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-            metrics = {}
+            metrics, vice_metrics = {}, []
             for name, _ in roles:
                 run = compiled_begin[name](run)
                 turn = []
@@ -432,12 +484,12 @@ def make_iteration(
                     turn.append(step_metrics)
                 metrics.update(_prefixed(name, stacked_mean(turn)))
                 run = compiled_end[name](run)
-            if has_vice:
-                steps = []
-                for _ in range(config.vice_steps):
-                    run, step_metrics = compiled_vice(run, goals)
-                    steps.append(step_metrics)
-                metrics.update(stacked_mean(steps))
+                if has_vice and config.vice_cadence == "turn":
+                    run = train_classifiers(run, goals, vice_metrics)
+            if has_vice and config.vice_cadence == "cycle":
+                run = train_classifiers(run, goals, vice_metrics)
+            if vice_metrics:
+                metrics.update(stacked_mean(vice_metrics))
             return run, metrics
 
     return Iteration(
@@ -472,7 +524,13 @@ def _policy_rollout(iteration: Iteration, env: envs.Env, train: ts.TrainState, k
 
 def _evaluation_env(iteration: Iteration, num_envs: int) -> envs.Env:
     config = iteration.config
-    return envs.load(config.task, physics=config.physics, num_envs=num_envs, image_size=iteration.env.config.image_size)
+    return envs.load(
+        config.task,
+        physics=config.physics,
+        contacts=config.contacts,
+        num_envs=num_envs,
+        image_size=iteration.env.config.image_size,
+    )
 
 
 @functools.lru_cache(maxsize=16)

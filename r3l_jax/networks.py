@@ -269,16 +269,18 @@ class ConvTrunk(nn.Module):
 
 
 class MLP(nn.Module):
-    """ReLU hidden layers, linear output."""
+    """ReLU hidden layers (each after a LayerNorm with `layer_norm`), linear output."""
 
     hidden: Sequence[int]
     out_dim: int
     kernel_init: Callable = nn.linear.default_kernel_init
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=self.kernel_init)(x))
+            x = nn.Dense(width, kernel_init=self.kernel_init)(x)
+            x = nn.relu(nn.LayerNorm()(x) if self.layer_norm else x)
         return nn.Dense(self.out_dim, kernel_init=self.kernel_init)(x)
 
 
@@ -317,6 +319,7 @@ class QEnsemble(nn.Module):
 
     hidden: Sequence[int]
     num_critics: int
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, features: jax.Array, action: jax.Array) -> jax.Array:
@@ -327,7 +330,7 @@ class QEnsemble(nn.Module):
             in_axes=None,
             out_axes=0,
             axis_size=self.num_critics,
-        )(self.hidden, 1)
+        )(self.hidden, 1, layer_norm=self.layer_norm)
         return heads(jnp.concatenate([features, action], axis=-1))[..., 0]
 
 
@@ -339,10 +342,11 @@ class Critic(nn.Module):
     hidden: Sequence[int]
     num_critics: int
     conv: ConvSpec = ConvSpec()
+    layer_norm: bool = False
 
     def setup(self):
         self.encoder = ObservationEncoder(self.spec, self.conv_filters, self.conv)
-        self.heads = QEnsemble(self.hidden, self.num_critics)
+        self.heads = QEnsemble(self.hidden, self.num_critics, self.layer_norm)
 
     def __call__(self, obs: Observation, action: jax.Array) -> jax.Array:
         return self.heads(self.encoder(obs), action)

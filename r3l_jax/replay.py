@@ -125,14 +125,32 @@ class Replay:
         env = jax.random.randint(key_env, (batch_size,), 0, self.num_envs)
         return segment, step, env
 
-    def sample(self, state: ReplayState, key: jax.Array, batch_size: int) -> dict:
-        """A batch {'obs', 'next_obs', **transitions}, leaves [batch_size, ...], uniform over transitions."""
+    def sample(self, state: ReplayState, key: jax.Array, batch_size: int, n_step: int = 1) -> dict:
+        """A batch {'obs', 'next_obs', **transitions}, leaves [batch_size, ...], uniform over transitions.
+
+        With `n_step` > 1, 'next_obs' is the observation k = min(n_step, H - t) steps after step t
+        (the end of the turn cuts the return, so it never spans another policy's steps or a reset),
+        'steps' is k, and 'later' holds steps t + 1 .. t + n_step - 1: their 'obs' and transitions,
+        leaves [n_step - 1, batch_size, ...], and 'valid' (i < k), past which they repeat the turn's
+        last step.
+        """
         segment, step, env = self.sample_indices(state, key, batch_size)
+        last = self.segment_length - 1
+        steps = jnp.minimum(n_step, self.segment_length - step)
         batch = {
             "obs": jax.tree.map(lambda x: x[segment, step, env], state.observations),
-            "next_obs": jax.tree.map(lambda x: x[segment, step + 1, env], state.observations),
+            "next_obs": jax.tree.map(lambda x: x[segment, step + steps, env], state.observations),
             **jax.tree.map(lambda x: x[segment, step, env], state.transitions),
         }
+        if n_step > 1:
+            ahead = jnp.arange(1, n_step)[:, None]
+            later = jnp.minimum(step + ahead, last)
+            batch["steps"] = steps
+            batch["later"] = {
+                "obs": jax.tree.map(lambda x: x[segment, later, env], state.observations),
+                **jax.tree.map(lambda x: x[segment, later, env], state.transitions),
+                "valid": ahead < steps,
+            }
         # The batch is materialised once: left free, XLA:GPU fused the index draws and the gather
         # into the patch extraction of every conv that reads the images, recomputing them per
         # patch element (one such fusion took 95 % of R3L's 10-seed policy update on an H100).

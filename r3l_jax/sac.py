@@ -63,7 +63,7 @@ def make_networks(config: Config) -> SACNetworks:
     """Actor, twin critic (with the encoder) and the shared Adam optimizer, sized by `config`."""
     sac = config.sac
     actor = TanhGaussianActor(sac.hidden, config.action_dim, sac.log_std_min, sac.log_std_max)
-    critic = Critic(config.sac_obs, sac.conv_filters, sac.hidden, sac.num_critics, config.conv)
+    critic = Critic(config.sac_obs, sac.conv_filters, sac.hidden, sac.num_critics, config.conv, sac.critic_layer_norm)
     target_entropy = -float(config.action_dim) if sac.target_entropy is None else sac.target_entropy
     return SACNetworks(actor, critic, optax.adam(sac.learning_rate), target_entropy)
 
@@ -106,7 +106,7 @@ def sample_tanh_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array) ->
 
 
 def soft_q_target(
-    reward: jax.Array, discount: float, next_q: jax.Array, alpha: jax.Array, next_log_prob: jax.Array
+    reward: jax.Array, discount: float | jax.Array, next_q: jax.Array, alpha: jax.Array, next_log_prob: jax.Array
 ) -> jax.Array:
     """y = r + gamma (min_i Q'_i(s', a') - alpha log pi(a'|s'))  (Eqs. 3 and 5, twin-Q minimum).
 
@@ -129,13 +129,15 @@ def make_losses(networks: SACNetworks, config: Config) -> SACLosses:
     actor, critic, discount = networks.actor, networks.critic, config.sac.discount
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, batch, reward, key):
-        """J_Q = 0.5 E[(Q_i(s, a) - y)^2] summed over the twin critics (Eq. 5)."""
+        """J_Q = 0.5 E[(Q_i(s, a) - y)^2] summed over the twin critics (Eq. 5). With 'steps' k in
+        the batch, `reward` is a k-step return and the target bootstraps with gamma^k."""
         batch_size = batch["action"].shape[0]
+        bootstrap = discount ** batch["steps"] if "steps" in batch else discount
         features = critic.apply(critic_params, concat_batches(batch["obs"], batch["next_obs"]), method=Critic.encode)
         obs_features, next_features = features[:batch_size], jax.lax.stop_gradient(features[batch_size:])
         next_action, next_log_prob = sample_tanh_gaussian(*actor.apply(actor_params, next_features), key)
         next_q = critic.apply(target_critic_params, batch["next_obs"], next_action)
-        target = jax.lax.stop_gradient(soft_q_target(reward, discount, next_q, alpha, next_log_prob))
+        target = jax.lax.stop_gradient(soft_q_target(reward, bootstrap, next_q, alpha, next_log_prob))
         q = critic.apply(critic_params, obs_features, batch["action"], method=Critic.q_from_features)
         loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q - target), axis=-1))
         return loss, (jax.lax.stop_gradient(obs_features), jnp.mean(q), jnp.mean(target))

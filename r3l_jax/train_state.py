@@ -164,34 +164,53 @@ def make_policy_update(
 
     Samples a batch from the policy's own replay (or from `replay_state`, a buffer it shares);
     computes the reward on the batch's current observations s_t with the current classifier (as
-    the authors' code does, rather than storing it); takes one RND predictor step on the same
-    batch; updates both running scales; takes one SAC step. The VICE classifier is trained
-    separately (`vice.make_update`, n_VICE per cycle).
+    the authors' code does, rather than storing it; with `SACConfig.n_step` = n, on s_t .. s_t+n-1
+    of the same turn, summed into the n-step return); takes one RND predictor step on the batch of
+    s_t; updates both running scales; takes one SAC step. The VICE classifier is trained separately
+    (`vice.make_update`, n_VICE after every turn).
     With `vae_params`, the replay holds images and SAC sees their frozen latents
     (`config.SACConfig.obs = latent_obs_spec(...)`); VICE and RND still see the images.
     """
     updates = make_updates(networks, config)
     vice_reward = None if networks.vice is None else vice.make_reward(networks.vice, config)
+    rnd_error = None if networks.rnd is None else rnd.make_error(networks.rnd)
     scale_args = {"coefficient": config.reward_scale_coefficient, "floor": config.reward_scale_floor}
+    n_step, batch_size = config.sac.n_step, config.sac.batch_size
 
     def update(
         policy: PolicyState, key: jax.Array, vae_params: Any = None, replay_state: ReplayState | None = None
     ) -> tuple[PolicyState, dict]:
         key_sample, key_sac = jax.random.split(key)
         replay_state = policy.replay if replay_state is None else replay_state
-        batch = replay.sample(replay_state, key_sample, config.sac.batch_size)
-        reward, metrics = jnp.zeros(config.sac.batch_size), {}
+        batch = replay.sample(replay_state, key_sample, batch_size, n_step)
+        later = batch.pop("later", None)
+        reward, after, metrics = jnp.zeros(batch_size), jnp.zeros((n_step - 1, batch_size)), {}
         extrinsic_scale, rnd_scale = policy.extrinsic_reward_scale, policy.rnd_reward_scale
         rnd_state = policy.rnd
+        # With n-step returns, the steps after t are scored as step t is (the classifier, the
+        # predictor before its step, the scales from before this batch), but update nothing.
         if weights.extrinsic:
             raw = batch["reward"] if policy.vice is None else vice_reward(policy.vice.params, batch["obs"])
+            if later is not None:
+                raw_after = (
+                    later["reward"]
+                    if policy.vice is None
+                    else over_steps(lambda obs: vice_reward(policy.vice.params, obs), later["obs"])
+                )
+                after = after + weights.extrinsic * normalize(extrinsic_scale, raw_after, **scale_args)[0]
             extrinsic, extrinsic_scale = normalize(extrinsic_scale, raw, **scale_args)
             reward, metrics["reward/extrinsic"] = reward + weights.extrinsic * extrinsic, jnp.mean(extrinsic)
         if policy.rnd is not None:
+            if later is not None:
+                params = (policy.rnd.predictor_params, policy.rnd.target_params)
+                error_after = over_steps(lambda obs: rnd_error(*params, obs), later["obs"])
+                after = after + weights.rnd * rnd.intrinsic_reward(rnd_scale, error_after, config)[0]
             rnd_state, error, rnd_metrics = updates.rnd(policy.rnd, batch["obs"])
             intrinsic, rnd_scale = rnd.intrinsic_reward(rnd_scale, error, config)
             reward, metrics["reward/rnd"] = reward + weights.rnd * intrinsic, jnp.mean(intrinsic)
             metrics.update(rnd_metrics)
+        if later is not None:
+            reward = reward + discounted_sum(after, later["valid"], config.sac.discount)
         if vae_params is not None:
             latent = {k: vae.encode_observation(networks.vae, vae_params, batch[k]) for k in ("obs", "next_obs")}
             batch = {**batch, **latent}
@@ -203,6 +222,20 @@ def make_policy_update(
         return new_policy, metrics
 
     return update
+
+
+def over_steps(score: Callable[[Any], jax.Array], obs: Any) -> jax.Array:
+    """`score` (one value per observation of a batch) of observations with leaves [steps, batch,
+    ...], scored as one batch of steps x batch: [steps, batch]."""
+    steps = jax.tree.leaves(obs)[0].shape[0]
+    return score(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), obs)).reshape(steps, -1)
+
+
+def discounted_sum(rewards_after: jax.Array, valid: jax.Array, discount: float) -> jax.Array:
+    """sum_i gamma^i r_{t+i} over the valid steps i = 1 .. n - 1 of each sample: with r_t, the
+    n-step return of Sutton and Barto (Eq. 7.1) less its bootstrap term. [n - 1, batch] -> [batch]."""
+    weights = discount ** jnp.arange(1, rewards_after.shape[0] + 1, dtype=rewards_after.dtype)
+    return jnp.sum(jnp.where(valid, weights[:, None] * rewards_after, 0.0), axis=0)
 
 
 def save(directory: str, state: TrainState) -> None:

@@ -79,7 +79,7 @@ class VICENetworks:
 
 def make_networks(config: Config) -> VICENetworks:
     vice = config.vice
-    classifier = Classifier(classifier_spec(config.obs), vice.conv_filters, vice.hidden, config.conv)
+    classifier = Classifier(classifier_spec(config.vice_obs), vice.conv_filters, vice.hidden, config.conv)
     return VICENetworks(classifier, optax.adam(vice.learning_rate))
 
 
@@ -158,7 +158,7 @@ def make_update(networks: VICENetworks, config: Config) -> Callable[..., tuple[V
     """`update(state, goal_obs, negative_obs, key) -> (state, metrics)`: one classifier step.
 
     `goal_obs` and `negative_obs` are observation dicts with one batch axis, holding at least the
-    classifier's keys (`classifier_spec(config.obs).keys`). Metrics report accuracy and mean logits
+    classifier's keys (`classifier_spec(config.vice_obs).keys`). Metrics report accuracy and mean logits
     on the unmixed inputs.
     """
     loss_fn = make_losses(networks, config)

@@ -1,5 +1,7 @@
 """The D'Claw tasks as pure, jit/vmap/scan-able, reset-free environments."""
 
+import dataclasses
+import itertools
 from importlib import metadata
 
 import jax
@@ -10,6 +12,7 @@ import pytest
 
 import envs
 from envs import dclaw, free_object, scripted
+from envs.scene import FAST, build_model
 from envs.wrappers import Episodic
 
 TASK_NAMES = list(envs.TASKS)
@@ -74,6 +77,102 @@ def test_two_thousand_random_steps_stay_finite_and_in_bounds(env):
     assert object_in_bounds(env.name, qpos[..., dclaw.NUM_JOINTS :])
     # Reset-free: the env never goes back to its start on its own.
     assert np.all(np.asarray(final.info["steps"]) == steps)
+
+
+def geom_name(model, geom: int) -> str:
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+
+
+def finger_of(model, geom: int) -> str | None:
+    prefix = geom_name(model, geom).split("_")[0]
+    return prefix if prefix in dclaw.FINGERS else None
+
+
+def colliding_geom_pairs(model) -> list[tuple[int, int]]:
+    """Geom pairs that the real claw and scene keep apart, found from the model alone: visible geoms
+    (invisible ones stand in for visible ones in contacts) of different bodies, not both fixed to the
+    world, not of one finger, and not the beads' rod (fingers and beads pass through it, as in the
+    authors' model)."""
+    solid = [g for g in range(model.ngeom) if model.geom_rgba[g, 3] > 0 and geom_name(model, g) != "rod"]
+    pairs = []
+    for a, b in itertools.combinations(solid, 2):
+        body_a, body_b = model.geom_bodyid[a], model.geom_bodyid[b]
+        fixed = model.body_weldid[body_a] == 0 and model.body_weldid[body_b] == 0
+        same_finger = finger_of(model, a) is not None and finger_of(model, a) == finger_of(model, b)
+        if body_a != body_b and not fixed and not same_finger:
+            pairs.append((a, b))
+    return pairs
+
+
+def deepest_overlaps(model, qposes: np.ndarray, pairs: list[tuple[int, int]]) -> np.ndarray:
+    """Per pair, the deepest overlap (m, 0 if never) of its two geoms over the states `qposes`."""
+    data = mujoco.MjData(model)
+    deepest = np.zeros(len(pairs))
+    for qpos in qposes:
+        data.qpos[:] = qpos
+        mujoco.mj_kinematics(model, data)
+        overlaps = [-mujoco.mj_geomDistance(model, data, a, b, 0.0, None) for a, b in pairs]
+        deepest = np.maximum(deepest, overlaps)
+    return deepest
+
+
+def overlap_report(model, pairs, deepest, limit: float) -> list[str]:
+    return [
+        f"{geom_name(model, a)}/{geom_name(model, b)} {1e3 * depth:.1f} mm"
+        for (a, b), depth in zip(pairs, deepest)
+        if depth > limit
+    ]
+
+
+HELD_STEPS = 5  # each random command is held this long, so the joints reach the ends of their ranges
+
+
+def test_random_actions_overlap_no_colliding_geoms_by_more_than_1_5_mm(env):
+    """8 envs x 400 control steps (80 random commands held 5 steps each) from random object starts;
+    every colliding pair is measured after every control step."""
+    batch, steps = 8, 400
+    keys = jax.random.split(jax.random.key(0), batch)
+    states = jax.vmap(env.reset_to)(keys, jax.vmap(env.task.sample_start)(keys))
+    commands = jax.random.uniform(jax.random.key(1), (steps // HELD_STEPS, batch, 9), minval=-1, maxval=1)
+    _, trajectory = jax.jit(lambda s, a: rollout(env, s, a))(states, jnp.repeat(commands, HELD_STEPS, axis=0))
+    qposes = np.asarray(trajectory.physics.qpos[1:]).reshape(-1, env.mj_model.nq)  # every state but the start
+    pairs = colliding_geom_pairs(env.mj_model)
+    deepest = deepest_overlaps(env.mj_model, qposes, pairs)
+    assert not overlap_report(env.mj_model, pairs, deepest, 1.5e-3)
+
+
+def test_sampled_claw_poses_bring_only_paired_geoms_together(env):
+    """2,560 claw poses, joints uniform within their command ranges widened by 0.3 rad (more than
+    contacts push a joint past its command), and the straight pose, where the tips are lowest; the
+    object at random starts: a colliding pair with no contact pair never touches, so the scene's
+    pairs cover every contact the claw can make."""
+    model = env.mj_model
+    declared = {frozenset(pair) for pair in zip(model.pair_geom1, model.pair_geom2)}
+    unpaired = [
+        (a, b)
+        for a, b in colliding_geom_pairs(model)
+        if frozenset((a, b)) not in declared and (finger_of(model, a) or finger_of(model, b))
+    ]
+    reach = np.tile([dclaw.CTRL_LIMITS[0], *dclaw.COMMAND_HALF_RANGE[1:3]], 3) + 0.3
+    rng = np.random.default_rng(0)
+    claw = np.concatenate([np.zeros((1, 9)), rng.uniform(-reach, reach, (2559, 9))])
+    keys = jax.random.split(jax.random.key(0), len(claw))
+    objects = np.asarray(jax.vmap(lambda k: env.task.object_qpos(env.task.sample_start(k)))(keys))
+    deepest = deepest_overlaps(model, np.concatenate([claw, objects], axis=1), unpaired)
+    assert not overlap_report(model, unpaired, deepest, 0.0)
+
+
+def test_the_object_contact_set_is_the_model_before_the_claw_collided():
+    for task in envs.TASKS.values():
+        old, new = (build_model(task.scene, FAST, contacts) for contacts in ("object", "claw"))
+        assert old.npair == len(task.scene.pairs)
+        assert new.npair == old.npair + len(dclaw.finger_pairs()) + len(task.scene.obstacle_pairs)
+
+
+def test_a_pair_naming_a_missing_geom_fails_at_build_time():
+    scene = dataclasses.replace(envs.TASKS["valve"].scene, obstacle_pairs=(("FF_tip", "valve_stnad"),))
+    with pytest.raises(ValueError, match="geoms the scene does not have: valve_stnad"):
+        build_model(scene, FAST)
 
 
 def test_same_key_same_trajectory(env):
@@ -214,8 +313,10 @@ def test_unknown_task_lists_the_valid_ones():
 
 
 def test_unknown_override_lists_the_valid_ones():
-    with pytest.raises(ValueError, match="unknown override.*frame_skip.*valid: image_size, num_envs"):
+    with pytest.raises(ValueError, match="unknown override.*frame_skip.*valid: contacts, image_size, num_envs"):
         envs.load("valve", frame_skip=5)
+    with pytest.raises(ValueError, match="unknown contact set 'fingers'"):
+        envs.load("valve", contacts="fingers")
     with pytest.raises(ValueError, match="unknown physics engine"):
         envs.load("valve", physics="bullet")
     with pytest.raises(ValueError, match="image_size must be one of"):

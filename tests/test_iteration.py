@@ -113,6 +113,8 @@ def test_each_program_compiles_once_and_both_cuts_agree(examples, caplog):
         for policy in (state.train.forward, state.train.perturb):
             assert np.all(np.asarray(policy.replay.num_segments) == 3)
         assert all(np.all(np.isfinite(v)) for v in metrics.values())
+        # Algorithm 1 trains the classifier n_VICE (here 1) times after every turn: 2 a cycle.
+        assert _adam_steps(state.train.forward.vice.opt_state) == 3 * 2
         results[program] = state
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
@@ -198,3 +200,31 @@ def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():
         "10 seeds in one program, patches float32, overlap on: 4.00x the env steps/s of 10 Python-driven runs of one "
         "seed each, run one after another (the authors' structure)",
     ]
+
+
+def _adam_steps(optimizer_state) -> int:
+    """Steps an optax Adam state has taken (the same on every seed here)."""
+    return int(np.asarray(optimizer_state[0].count)[0])
+
+
+def test_rewards_on_latents_and_a_classifier_trained_once_a_cycle(examples):
+    config = dataclasses.replace(small_config("r3l", reward_obs="latent", vice_cadence="cycle"), vice_steps=2)
+    iteration, state, goals = start(config, examples)
+    state, _ = iteration.cycle(state, goals)
+    state, metrics = iteration.cycle(state, goals)
+    assert all(np.all(np.isfinite(v)) for v in metrics.values())
+    assert _adam_steps(state.train.forward.vice.opt_state) == 2 * 2  # n_VICE once per cycle, not per turn
+    # No learner reads pixels after the VAE: the replay keeps none, and RND and VICE have no convs.
+    assert set(state.train.forward.replay.observations) == {"latent", "claw_qpos", "last_action"}
+    for params in (state.train.forward.rnd.predictor_params, state.train.forward.vice.params):
+        assert not any("Conv" in jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_leaves_with_path(params))
+    assert iteration.learner.vice_obs.vector_dims == (("latent", iteration.learner.vae.latent_dim),)
+    # A method with no VAE has no latent to read: its classifier keeps the pixels.
+    assert not small_config("vice", reward_obs="latent").rewards_read_latent
+
+
+def test_unknown_choices_of_the_iteration_are_named():
+    with pytest.raises(ValueError, match="vice_cadence must be one of turn, cycle, got 'epoch'"):
+        small_config("r3l", vice_cadence="epoch")
+    with pytest.raises(ValueError, match="reward_obs must be one of pixels, latent"):
+        small_config("r3l", reward_obs="state")

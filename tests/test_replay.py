@@ -99,3 +99,23 @@ def test_bad_inputs_raise_clear_errors(replay):
         jax.jit(replay.add)(replay.init(), dict(obs, pixels=obs["pixels"].astype(jnp.float32)), transitions)
     with pytest.raises(ValueError, match="replay transitions"):
         replay.add(replay.init(), obs, {"action": transitions["action"][:, :, :4]})
+
+
+def test_n_step_samples_stop_at_the_end_of_the_turn(replay):
+    state = jax.jit(replay.add)(replay.init(), *segment(0))
+    batch = replay.sample(state, jax.random.key(3), 256, n_step=2)
+    qpos = np.asarray(batch["obs"]["claw_qpos"][:, 0])
+    step = qpos % 10  # the step within the turn, 0 .. H - 1
+    steps = np.asarray(batch["steps"])
+    np.testing.assert_array_equal(steps, np.minimum(2, H - step))
+    np.testing.assert_array_equal(np.asarray(batch["next_obs"]["claw_qpos"][:, 0]), qpos + steps)
+    later = batch["later"]
+    assert later["obs"]["claw_qpos"].shape == (1, 256, 9) and later["action"].shape == (1, 256, 9)
+    np.testing.assert_array_equal(np.asarray(later["valid"][0]), step + 1 < H)
+    # A step past the turn's end repeats its last step (and is masked out of the return).
+    np.testing.assert_array_equal(
+        np.asarray(later["obs"]["claw_qpos"][0, :, 0]), np.minimum(qpos + 1, qpos - step + H - 1)
+    )
+    np.testing.assert_array_equal(np.asarray(later["action"][0, :, 0]), np.minimum(qpos + 1, qpos - step + H - 1))
+    assert set(step) == set(range(H))
+    assert "later" not in replay.sample(state, jax.random.key(3), 8)

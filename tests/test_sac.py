@@ -1,6 +1,8 @@
 """SAC: hand-computed losses (jitted and not), the temperature's gradient sign, parameter
 isolation, non-finite flags, and learning a point-mass task reproducibly."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -127,6 +129,24 @@ def test_twin_critics_are_one_vmapped_ensemble(setup):
     kernels = [x for x in jax.tree.leaves(state.critic_params) if x.ndim == 3]
     assert kernels and all(k.shape[0] == 2 for k in kernels)
     assert not np.allclose(kernels[0][0], kernels[0][1])  # independently initialised heads
+
+
+def test_critic_layer_norm_normalises_each_hidden_layer_of_every_q_head():
+    config = dataclasses.replace(CONFIG, sac=dataclasses.replace(CONFIG.sac, critic_layer_norm=True))
+    networks = sac.make_networks(config)
+    state = sac.init(networks, config, jax.random.key(0))
+    heads = state.critic_params["params"]["heads"]["VmapMLP_0"]
+    assert sorted(k for k in heads if k.startswith("LayerNorm")) == ["LayerNorm_0", "LayerNorm_1"]
+    assert heads["LayerNorm_0"]["scale"].shape == (2, config.sac.hidden[0])  # one per twin
+    # At init the biases are zero, so LayerNorm makes Q blind to the scale of its input.
+    features, action = jax.random.normal(jax.random.key(1), (8, 3)), jax.random.normal(jax.random.key(4), (8, 2))
+    q = networks.critic.apply(state.critic_params, features, action, method=Critic.q_from_features)
+    q_scaled = networks.critic.apply(state.critic_params, 1e3 * features, 1e3 * action, method=Critic.q_from_features)
+    np.testing.assert_allclose(q, q_scaled, rtol=1e-3, atol=1e-4)
+    batch = batch_of(jax.random.key(2))
+    new_state, metrics = jax.jit(sac.make_update(networks, config))(state, batch, jnp.ones(8), jax.random.key(3))
+    assert np.isfinite(float(metrics["sac/critic_loss"])) and not bool(metrics["sac/nonfinite"])
+    assert not np.allclose(new_state.critic_params["params"]["heads"]["VmapMLP_0"]["LayerNorm_0"]["scale"], 1.0)
 
 
 def test_point_mass_learns_and_reproduces():

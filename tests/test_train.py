@@ -125,12 +125,15 @@ def test_a_checkpoint_evaluated_again_gives_the_numbers_the_run_logged(whole, tm
 
 
 def forget_later_fields(run_dir: Path) -> None:
-    """Make `run_dir` look written before `iteration.overlap_physics` and the `ADDED_FIELDS` existed."""
+    """Make `run_dir` look written before `iteration.overlap_physics` and the `ADDED_FIELDS` existed,
+    those that hold their old value (a run with another value cannot predate its key)."""
     for path in [run_dir / train.CONFIG_FILE, *(run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG_FILE}")]:
         stored = json.loads(path.read_text())
         for dotted in ("iteration.overlap_physics", *ADDED_FIELDS):
             *parents, name = dotted.split(".")
-            functools.reduce(dict.__getitem__, parents, stored).pop(name)
+            group = functools.reduce(dict.__getitem__, parents, stored)
+            if dotted not in ADDED_FIELDS or group[name] == ADDED_FIELDS[dotted]:
+                group.pop(name)
         path.write_text(json.dumps(stored))
 
 
@@ -251,6 +254,21 @@ def test_a_resume_from_a_missing_or_foreign_config_json_is_refused_untouched(sto
     assert train.main(["--out", str(run_dir), "--resume"]) == 1
     assert message in capsys.readouterr().err
     assert sorted((p.name, p.read_bytes()) for p in run_dir.iterdir()) == before
+
+
+def test_a_run_made_before_the_claw_collided_resumes_only_with_its_old_model(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    stored = train.run_dict(train.config_from_args(train.parse_args([*ARGS, "--out", str(run_dir)])), 2)
+    del stored["iteration"]["contacts"]  # written before the model had a version
+    (run_dir / train.CONFIG_FILE).write_text(json.dumps(stored))
+    before = (run_dir / train.CONFIG_FILE).read_bytes()
+    assert train.main([*ARGS, "--out", str(run_dir), "--resume"]) == 1
+    error = capsys.readouterr().err
+    assert 'iteration.contacts: checkpoint "object", this run "claw"' in error and error.count("\n") == 1
+    assert (run_dir / train.CONFIG_FILE).read_bytes() == before
+    # Resumed from its config.json alone, it goes on with the model it was made with.
+    assert train.stored_run(run_dir)[0].iteration.contacts == "object"
 
 
 def test_goal_images_for_a_state_method_are_refused(tmp_path):

@@ -2,6 +2,7 @@
 counters, and save/restore giving identical actions."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -129,3 +130,35 @@ def test_reward_composition_matches_a_hand_computation(built):
     np.testing.assert_allclose(metrics["reward/extrinsic"], np.mean(logits / 2.0), rtol=1e-5)
     np.testing.assert_allclose(metrics["reward/rnd"], np.mean(error / 4.0), rtol=1e-5)
     np.testing.assert_allclose(metrics["reward/total"], np.mean(0.5 * logits / 2.0 + 3.0 * error / 4.0), rtol=1e-5)
+
+
+def test_n_step_return_sums_the_turns_rewards_scored_as_step_t(built):
+    """With n_step = 3: r_t + gamma r_t+1 + gamma^2 r_t+2 while the turn lasts, each r scored by the
+    classifier and the predictor before the step, over the scales from before the batch."""
+    networks, replay, make = built
+    config = dataclasses.replace(CONFIG, sac=dataclasses.replace(CONFIG.sac, n_step=3))
+    state = make(jax.random.key(0))
+    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    forward = state.forward.replace(
+        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))}),
+        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)),
+        rnd_reward_scale=RunningScale(jnp.float32(4.0)),
+    )
+    weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
+    key = jax.random.key(3)
+    _, metrics = jax.jit(ts.make_policy_update(networks, config, replay, weights))(forward, key)
+
+    batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size, n_step=3)
+    logit = functools.partial(vice.make_reward(networks.vice, CONFIG), forward.vice.params)
+    error = functools.partial(rnd.make_error(networks.rnd), forward.rnd.predictor_params, forward.rnd.target_params)
+
+    def reward(obs):
+        return 0.5 * logit(obs) / 2.0 + 3.0 * error(obs) / 4.0
+
+    later = [jax.tree.map(lambda x, i=i: x[i], batch["later"]["obs"]) for i in range(2)]
+    valid = np.asarray(batch["later"]["valid"])
+    gamma = CONFIG.sac.discount
+    expected = reward(batch["obs"]) + sum(gamma ** (i + 1) * valid[i] * reward(later[i]) for i in range(2))
+    np.testing.assert_allclose(metrics["reward/total"], np.mean(expected), rtol=1e-5)
+    assert valid.any() and not valid.all()  # the turn's end cut some returns
