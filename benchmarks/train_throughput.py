@@ -238,7 +238,7 @@ def main() -> None:
                 )
         for conv in convs:  # the parts do not depend on the overlap
             cycle_config = with_variant(config, **conv)
-            parts = time_parts(cycle_config, seeds, calls=5)
+            parts = time_parts(cycle_config, seeds, calls=20)
             cycles = [r for r in report["rows"] if r.get("seeds") == seeds and "program" in r and _same_conv(r, conv)]
             report["rows"].append({"seeds": seeds, **conv, "parts": parts})
             for line in parts_lines(cycle_config, seeds, conv, parts, cycles):
@@ -267,21 +267,20 @@ def conv_name(row: dict) -> str:
 
 
 def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict, cycles: list[dict]) -> list[str]:
-    """The parts of one env step, and against each timed cycle's time per env step the rest: host
-    round trips, replay writes, the loop itself (with the physics overlapped, the part of the
-    physics hidden behind the updates comes off the rest)."""
+    """The parts of one env step, each timed alone (so each pays its own dispatch, and the physics
+    its host callback), against each timed cycle's time per env step, where they run together (and
+    the physics may hide behind the updates)."""
     ms = parts["ms"]
     listed = ", ".join(f"{name} {value:.2f}" for name, value in ms.items())
     lines = [
-        f"{seeds:>5} {conv_name(conv):>38} parts of one env step, ms: {listed}; "
+        f"{seeds:>5} {conv_name(conv):>38} parts of one env step, ms: {listed} (sum {sum(ms.values()):.2f}); "
         f"the whole task-policy update {parts['task_policy_update_ms']:.2f} (render: {parts['renderer']})"
     ]
     steps_per_cycle = config.turn_length * len(config.method_spec.roles)
     for row in cycles:
         per_step = 1e3 * row["seconds_per_cycle"] / steps_per_cycle
         lines.append(
-            f"{seeds:>5} {variant_name(row):>38} {row['program']}: {per_step:.2f} ms per env step, "
-            f"the parts sum to {sum(ms.values()):.2f}, the rest {per_step - sum(ms.values()):.2f}"
+            f"{seeds:>5} {variant_name(row):>38} {row['program']}: {per_step:.2f} ms per env step in the cycle"
         )
     return lines
 

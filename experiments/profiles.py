@@ -53,6 +53,7 @@ ADDED_FIELDS = {
     "iteration.reward_obs": "pixels",
     "iteration.learner.sac.critic_layer_norm": False,
     "iteration.learner.vice.obs": None,
+    "iteration.learner.extrinsic_reward_centering": False,
 }
 
 

@@ -238,6 +238,11 @@ class Config:
     # Update coefficient of the running std estimates that normalise the VICE and RND rewards.
     reward_scale_coefficient: float = 0.99
     reward_scale_floor: float = 1e-3
+    # Subtract a running mean (the same coefficient) from the extrinsic reward before dividing it by
+    # its std: beyond the paper, off by default. Un-centred classifier logits over a small std can
+    # make every step's reward near -100; in a task that never ends, a constant shift of the reward
+    # leaves the order of policies as it is and only moves Q.
+    extrinsic_reward_centering: bool = False
     # Of SAC's encoder, the VICE classifier, RND's networks and the VAE (see `ConvImpl`).
     conv_impl: ConvImpl = DEFAULT_CONV_IMPL
     conv_dtype: ConvDtype = "float32"

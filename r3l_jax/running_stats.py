@@ -3,7 +3,7 @@
 Algorithm 1 of the paper: "update running estimate of standard deviations of classifier and RND
 reward"; the update coefficient is 0.99 (Appendix B). The scale starts at 1 and follows
 s <- c s + (1 - c) max(std(x), floor) after each batch. No mean is subtracted, as in the
-authors' code.
+authors' code, unless asked (`center`, `Config.extrinsic_reward_centering`).
 """
 
 from __future__ import annotations
@@ -16,6 +16,20 @@ from flax import struct
 @struct.dataclass
 class RunningScale:
     scale: jax.Array
+
+
+@struct.dataclass
+class RunningMean:
+    mean: jax.Array
+
+
+def init_running_mean() -> RunningMean:
+    return RunningMean(jnp.zeros((), jnp.float32))
+
+
+def center(stats: RunningMean, raw: jax.Array, coefficient: float) -> tuple[jax.Array, RunningMean]:
+    """Return (raw - m, updated stats), m from before this batch; m <- c m + (1 - c) mean(raw)."""
+    return raw - stats.mean, RunningMean(coefficient * stats.mean + (1.0 - coefficient) * jnp.mean(raw))
 
 
 def init_running_scale() -> RunningScale:

@@ -23,7 +23,7 @@ from r3l_jax import counters, rnd, sac, vae, vice
 from r3l_jax.config import Config
 from r3l_jax.gradients import any_nonfinite
 from r3l_jax.replay import Replay, ReplayState
-from r3l_jax.running_stats import RunningScale, init_running_scale, normalize
+from r3l_jax.running_stats import RunningMean, RunningScale, center, init_running_mean, init_running_scale, normalize
 
 
 @struct.dataclass
@@ -34,6 +34,7 @@ class PolicyState:
     replay: ReplayState | None  # None: the policy learns from another policy's buffer (one shared D)
     extrinsic_reward_scale: RunningScale
     rnd_reward_scale: RunningScale
+    extrinsic_reward_mean: RunningMean | None = None  # with `Config.extrinsic_reward_centering`
 
 
 @struct.dataclass
@@ -123,6 +124,7 @@ def make_policy_state(
         replay=None if replay is None else replay.init(),
         extrinsic_reward_scale=init_running_scale(),
         rnd_reward_scale=init_running_scale(),
+        extrinsic_reward_mean=init_running_mean() if config.extrinsic_reward_centering else None,
     )
 
 
@@ -186,17 +188,23 @@ def make_policy_update(
         later = batch.pop("later", None)
         reward, after, metrics = jnp.zeros(batch_size), jnp.zeros((n_step - 1, batch_size)), {}
         extrinsic_scale, rnd_scale = policy.extrinsic_reward_scale, policy.rnd_reward_scale
-        rnd_state = policy.rnd
+        extrinsic_mean, rnd_state = policy.extrinsic_reward_mean, policy.rnd
         # With n-step returns, the steps after t are scored as step t is (the classifier, the
         # predictor before its step, the scales from before this batch), but update nothing.
         if weights.extrinsic:
             raw = batch["reward"] if policy.vice is None else vice_reward(policy.vice.params, batch["obs"])
+            raw_after = None
             if later is not None:
                 raw_after = (
                     later["reward"]
                     if policy.vice is None
                     else over_steps(lambda obs: vice_reward(policy.vice.params, obs), later["obs"])
                 )
+            if extrinsic_mean is not None:
+                shift = extrinsic_mean.mean
+                raw, extrinsic_mean = center(extrinsic_mean, raw, config.reward_scale_coefficient)
+                raw_after = None if raw_after is None else raw_after - shift
+            if raw_after is not None:
                 after = after + weights.extrinsic * normalize(extrinsic_scale, raw_after, **scale_args)[0]
             extrinsic, extrinsic_scale = normalize(extrinsic_scale, raw, **scale_args)
             reward, metrics["reward/extrinsic"] = reward + weights.extrinsic * extrinsic, jnp.mean(extrinsic)
@@ -217,7 +225,11 @@ def make_policy_update(
         sac_state, sac_metrics = updates.sac(policy.sac, batch, reward, key_sac)
         metrics.update(sac_metrics, **{"reward/total": jnp.mean(reward), "replay/nonfinite": any_nonfinite(batch)})
         new_policy = policy.replace(
-            sac=sac_state, rnd=rnd_state, extrinsic_reward_scale=extrinsic_scale, rnd_reward_scale=rnd_scale
+            sac=sac_state,
+            rnd=rnd_state,
+            extrinsic_reward_scale=extrinsic_scale,
+            rnd_reward_scale=rnd_scale,
+            extrinsic_reward_mean=extrinsic_mean,
         )
         return new_policy, metrics
 

@@ -14,7 +14,7 @@ from r3l_jax import train_state as ts
 from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
 from r3l_jax.networks import example_observation
 from r3l_jax.replay import make_replay
-from r3l_jax.running_stats import RunningScale
+from r3l_jax.running_stats import RunningMean, RunningScale
 
 CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
 
@@ -162,3 +162,29 @@ def test_n_step_return_sums_the_turns_rewards_scored_as_step_t(built):
     expected = reward(batch["obs"]) + sum(gamma ** (i + 1) * valid[i] * reward(later[i]) for i in range(2))
     np.testing.assert_allclose(metrics["reward/total"], np.mean(expected), rtol=1e-5)
     assert valid.any() and not valid.all()  # the turn's end cut some returns
+
+
+def test_extrinsic_centering_subtracts_the_running_mean_from_before_the_batch(built):
+    networks, replay, _ = built
+    config = dataclasses.replace(CONFIG, extrinsic_reward_centering=True)
+    state = jax.jit(lambda key: ts.make_train_state(networks, config, replay, key))(jax.random.key(0))
+    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    forward = state.forward.replace(
+        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))}),
+        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)),
+        extrinsic_reward_mean=RunningMean(jnp.float32(3.0)),
+    )
+    key = jax.random.key(3)
+    update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=0.0))
+    new_forward, metrics = jax.jit(update)(forward, key)
+
+    batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size)
+    logits = vice.make_reward(networks.vice, CONFIG)(forward.vice.params, batch["obs"])
+    np.testing.assert_allclose(metrics["reward/extrinsic"], np.mean((logits - 3.0) / 2.0), rtol=1e-5)
+    np.testing.assert_allclose(new_forward.extrinsic_reward_mean.mean, 0.99 * 3.0 + 0.01 * np.mean(logits), rtol=1e-5)
+    # The std of the centred reward is the std of the raw one: the scale moves as without centring.
+    np.testing.assert_allclose(
+        new_forward.extrinsic_reward_scale.scale, 0.99 * 2.0 + 0.01 * max(np.std(logits), 1e-3), rtol=1e-5
+    )
+    assert ts.make_train_state(networks, CONFIG, replay, key).forward.extrinsic_reward_mean is None
