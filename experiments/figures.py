@@ -7,6 +7,11 @@ A sweep directory holds one run directory per (task, method) at `<task>/<method>
 `experiments.train --out` writes it; runs without `summary.json` are incomplete and are drawn up to
 where they are. Every figure's numbers are also written as CSV, every table as Markdown.
 
+A reset controller on a task with several reset states (the free object's three) has one run per
+reset state, at `<task>/<method>/reset_goal_<K>/`. The figures draw it as one method whose samples
+are the seeds of all its reset states, as the paper averages them, at the env steps they all have;
+it is incomplete until every reset state has run to the end.
+
 - Fig. 7: evaluation measure against env steps per seed, one line per method: the mean over seeds
   with a 95 % percentile-bootstrap band; the final values (each run's last evaluation) as a table.
 - Fig. 4: env steps until the training-time measure of the task policy (mean over seeds, trailing
@@ -23,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -38,6 +44,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import EngFormatter
 
+import envs
 from r3l_jax import methods
 from r3l_jax.run_log import JSONL, read_metrics
 
@@ -93,6 +100,7 @@ METHOD_COLOURS = {
 }
 _FALLBACK_COLOURS = ("#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#31a354", "#756bb1")
 FIG4_CELL_NAMES = tuple(cell.name for cell in methods.FIG4_CELLS)
+RESET_STATE_DIR = re.compile(r"reset_goal_(\d+)")
 
 
 class FiguresError(RuntimeError):
@@ -180,6 +188,22 @@ class Run:
     evaluation: Series
     success: Series
     training: Series
+    reset_goal: int | None = None  # K of a `<task>/<method>/reset_goal_<K>/` run directory
+    pooled: tuple[Run, ...] = ()  # the reset states' runs whose seeds this one holds; () for one run directory
+
+
+def reset_state_dir(reset_goal: int) -> str:
+    """The directory, below its method's, of a reset controller's run toward reset state `reset_goal`."""
+    return f"reset_goal_{reset_goal}"
+
+
+def reset_state_count(task: str, method: str) -> int:
+    """How many reset states `method` learns toward on `task`: all of the task's for a reset controller,
+    0 for a method with none (or a task this version does not know)."""
+    spec = methods.METHODS.get(method)
+    if spec is None or spec.second is None or spec.second.goal != "reset" or task not in envs.TASKS:
+        return 0
+    return len(envs.TASKS[task].reset_goals)
 
 
 def seed_series(records: list[dict], name: str) -> Series:
@@ -192,9 +216,15 @@ def seed_series(records: list[dict], name: str) -> Series:
     return Series(np.array([r["step"] for r in rows], dtype=np.int64), values.reshape(len(seeds), len(rows)))
 
 
-def find_run_dirs(sweep_dir: Path) -> list[Path]:
-    found = {p.parent for name in (CONFIG_FILE, JSONL) for p in sweep_dir.glob(f"*/*/{name}")}
-    return sorted(found)
+def find_run_dirs(sweep_dir: Path) -> list[tuple[Path, int | None]]:
+    """Every run directory with its reset state: `<task>/<method>/` (None), `<task>/<method>/reset_goal_<K>/` (K)."""
+    found = {}
+    for name in (CONFIG_FILE, JSONL):
+        found |= {p.parent: None for p in sweep_dir.glob(f"*/*/{name}")}
+        for p in sweep_dir.glob(f"*/*/reset_goal_*/{name}"):
+            if match := RESET_STATE_DIR.fullmatch(p.parent.name):
+                found[p.parent] = int(match[1])
+    return sorted(found.items())
 
 
 def _read_json(path: Path) -> dict:
@@ -207,7 +237,7 @@ def _read_json(path: Path) -> dict:
     return value
 
 
-def load_run(run_dir: Path) -> Run:
+def load_run(run_dir: Path, reset_goal: int | None = None) -> Run:
     try:
         records = read_metrics(run_dir)
     except ValueError as e:
@@ -217,16 +247,38 @@ def load_run(run_dir: Path) -> Run:
         _read_json(run_dir / SUMMARY_FILE)
     if (run_dir / CONFIG_FILE).exists():
         _read_json(run_dir / CONFIG_FILE)
+    method_dir = run_dir if reset_goal is None else run_dir.parent
     return Run(
-        task=run_dir.parent.name,
-        method=run_dir.name,
+        task=method_dir.parent.name,
+        method=method_dir.name,
         path=run_dir,
         complete=complete,
         last_step=records[-1]["step"] if records else 0,
         evaluation=seed_series(records, EVAL_MEASURE),
         success=seed_series(records, EVAL_SUCCESS),
         training=seed_series(records, TRAIN_MEASURE),
+        reset_goal=reset_goal,
     )
+
+
+def check_reset_states(runs: list[Run]) -> None:
+    """Reset-state runs only of a reset state their method has, and never beside a run in the method's own
+    directory: that run is of some reset state too (reset state 0, where an earlier sweep wrote it), and
+    which one is not for the figures to guess."""
+    own_directory = {(r.task, r.method) for r in runs if r.reset_goal is None}
+    for run in runs:
+        if run.reset_goal is None:
+            continue
+        count = reset_state_count(run.task, run.method)
+        if run.reset_goal >= count:
+            raise FiguresError(
+                f"{run.path}: {run.method} on {run.task} has {count} reset states, no reset state {run.reset_goal}"
+            )
+        if (run.task, run.method) in own_directory:
+            raise FiguresError(
+                f"{run.path.parent} holds a run of its own beside its reset states' runs; move it into "
+                f"{reset_state_dir(0)}/ (or the reset state its config.json names) below it"
+            )
 
 
 def load_sweep(sweep_dir) -> list[Run]:
@@ -239,7 +291,51 @@ def load_sweep(sweep_dir) -> list[Run]:
         raise FiguresError(
             f"{sweep_dir} holds no run directories (<task>/<method>/ with {CONFIG_FILE} or {JSONL}): not a sweep"
         )
-    return [load_run(d) for d in run_dirs]
+    runs = [load_run(d, reset_goal) for d, reset_goal in run_dirs]
+    check_reset_states(runs)
+    return runs
+
+
+def pooled_series(series: list[Series]) -> Series:
+    """The seeds of every series stacked, at the env steps all of them have."""
+    steps = functools.reduce(np.intersect1d, [s.steps for s in series])
+    return Series(steps, np.concatenate([s.values[:, np.isin(s.steps, steps)] for s in series]))
+
+
+def pooled_run(parts: list[Run]) -> Run:
+    """A method's runs of its reset states as one run holding all their seeds, drawn up to the last env step
+    they all have; it is complete once every reset state of the method has a complete run."""
+    first = parts[0]
+    count = reset_state_count(first.task, first.method)
+    return Run(
+        task=first.task,
+        method=first.method,
+        path=first.path if first.reset_goal is None else first.path.parent,
+        complete=len(parts) == count and all(p.complete for p in parts),
+        last_step=min(p.last_step for p in parts),
+        evaluation=pooled_series([p.evaluation for p in parts]),
+        success=pooled_series([p.success for p in parts]),
+        training=pooled_series([p.training for p in parts]),
+        pooled=tuple(parts),
+    )
+
+
+def method_runs(runs: list[Run]) -> list[Run]:
+    """One run per (task, method): a reset controller's runs of several reset states pooled into one.
+
+    A run in the method's own directory on a task with several reset states (as sweeps wrote before
+    they ran every reset state) is pooled too, so that it reads as one of them."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in in_figure_order(runs):
+        groups.setdefault((run.task, run.method), []).append(run)
+    return [pooled_run(parts) if are_reset_states(parts) else parts[0] for parts in groups.values()]
+
+
+def are_reset_states(parts: list[Run]) -> bool:
+    """Whether a method's runs on a task stand for its reset states (a lone one in the method's own
+    directory too, where the method has several)."""
+    first = parts[0]
+    return len(parts) > 1 or first.reset_goal is not None or reset_state_count(first.task, first.method) > 1
 
 
 # ------------------------------------------------------------------------------------------ selections
@@ -268,13 +364,20 @@ def choose_fig5_method(present, preferred: str) -> str | None:
     return next((m for m in methods.METHODS if m in present and is_reset_free_single_goal(m)), None)
 
 
-def runs_by_task(runs: list[Run]) -> dict[str, dict[str, Run]]:
-    """Tasks in Fig. 7's order; methods in `methods.METHODS` order, then any unknown ones by name."""
+def in_figure_order(runs: list[Run]) -> list[Run]:
+    """Tasks in Fig. 7's order; methods in `methods.METHODS` order, then any unknown ones by name; then reset states."""
+    task_rank = {task: i for i, task in enumerate(ordered_tasks(r.task for r in runs))}
     rank = {name: i for i, name in enumerate(methods.METHODS)}
+    # A run in the method's own directory sorts as reset state 0: the two never both exist (`check_reset_states`).
+    return sorted(runs, key=lambda r: (task_rank[r.task], rank.get(r.method, len(rank)), r.method, r.reset_goal or 0))
+
+
+def runs_by_task(runs: list[Run]) -> dict[str, dict[str, Run]]:
+    """{task: {method: run}} of one run per (task, method) (`method_runs`), in figure order."""
     table: dict[str, dict[str, Run]] = {}
-    for run in sorted(runs, key=lambda r: (rank.get(r.method, len(rank)), r.method)):
+    for run in in_figure_order(runs):
         table.setdefault(run.task, {})[run.method] = run
-    return {task: table[task] for task in ordered_tasks(table)}
+    return table
 
 
 def method_colour(name: str) -> str:
@@ -291,6 +394,31 @@ def method_label(name: str) -> str:
     if method is not None and name in FIG4_CELL_NAMES:
         return cell_label(method, ", ")
     return name
+
+
+def reset_states_text(run: Run) -> str:
+    """How many of its method's reset states a run pools, '' where the method has at most one."""
+    count = reset_state_count(run.task, run.method)
+    if count <= 1:
+        return ""
+    if len(run.pooled) == count:
+        return f"mean of {count} reset states"
+    return f"{len(run.pooled)} of {count} reset states"
+
+
+def run_label(run: Run) -> str:
+    text = reset_states_text(run)
+    return method_label(run.method) + (f" ({text})" if text else "")
+
+
+def legend_label(method: str, by_task: dict[str, dict[str, Run]]) -> str:
+    """A method's label in the figure of every task, naming the tasks where it pools reset states."""
+    notes = [
+        f"{task.replace('_', ' ')}: {text}"
+        for task, task_runs in by_task.items()
+        if method in task_runs and (text := reset_states_text(task_runs[method]))
+    ]
+    return method_label(method) + (f" ({'; '.join(notes)})" if notes else "")
 
 
 def cell_label(method: methods.Method, sep: str) -> str:
@@ -437,20 +565,25 @@ def fig7_curves(task_runs: dict[str, Run]) -> dict[str, Curve]:
     return {m: curve(task_runs[m].evaluation) for m in fig7_methods(task_runs) if not task_runs[m].evaluation.empty}
 
 
-def draw_fig7_panel(ax, task: str, curves: dict[str, Curve]) -> None:
+def draw_fig7_panel(ax, task: str, task_runs: dict[str, Run], curves: dict[str, Curve]) -> None:
     for method, c in curves.items():
-        draw_curve(ax, c, method_colour(method), method_label(method))
+        draw_curve(ax, c, method_colour(method), run_label(task_runs[method]))
     ax.set_title(TASK_TITLES.get(task, task))
     style_steps_axis(ax, task, f"evaluation: {measure_label(task)}")
 
 
-def fig7_csv(curves: dict[str, Curve]) -> str:
+def pooled_count(run: Run) -> int | str:
+    """The `reset_states` column: how many reset states' runs a method's samples pool ('' for one run directory)."""
+    return len(run.pooled) or ""
+
+
+def fig7_csv(task_runs: dict[str, Run], curves: dict[str, Curve]) -> str:
     rows = [
-        [m, int(s), _number(mean), _number(lo), _number(hi), c.n_seeds]
+        [m, int(s), _number(mean), _number(lo), _number(hi), c.n_seeds, pooled_count(task_runs[m])]
         for m, c in curves.items()
         for s, mean, lo, hi in zip(c.steps, c.mean, c.low, c.high)
     ]
-    return csv_text(["method", "step", "mean", "low", "high", "n_seeds"], rows)
+    return csv_text(["method", "step", "mean", "low", "high", "n_seeds", "reset_states"], rows)
 
 
 def write_fig7(by_task: dict[str, dict[str, Run]], out: Path) -> dict[str, list[str]]:
@@ -461,18 +594,19 @@ def write_fig7(by_task: dict[str, dict[str, Run]], out: Path) -> dict[str, list[
     for task, task_curves in curves.items():
         figure = new_figure(6.4, 4.4)
         ax = figure.add_subplot()
-        draw_fig7_panel(ax, task, task_curves)
+        draw_fig7_panel(ax, task, by_task[task], task_curves)
         ax.legend(fontsize="small")
         save(figure, out / f"fig7_{task}.png")
-        (out / f"fig7_{task}.csv").write_text(fig7_csv(task_curves))
+        (out / f"fig7_{task}.csv").write_text(fig7_csv(by_task[task], task_curves))
         files[task] = [f"fig7_{task}.png", f"fig7_{task}.csv"]
     if curves:
         figure = new_figure(4.8 * len(curves), 4.4)
         axes = figure.subplots(1, len(curves), squeeze=False)[0]
         for ax, (task, task_curves) in zip(axes, curves.items()):
-            draw_fig7_panel(ax, task, task_curves)
+            draw_fig7_panel(ax, task, by_task[task], task_curves)
         shown = {m for task_curves in curves.values() for m in task_curves}
-        handles = [Patch(color=method_colour(m), label=method_label(m)) for m in fig7_methods(shown)]
+        drawn = {task: by_task[task] for task in curves}
+        handles = [Patch(color=method_colour(m), label=legend_label(m, drawn)) for m in fig7_methods(shown)]
         figure.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 6), fontsize="small")
         save(figure, out / "fig7.png")
         files[""] = ["fig7.png"]
@@ -487,28 +621,56 @@ def fig7_finals(by_task: dict[str, dict[str, Run]]) -> list[tuple[str, str, Run,
     ]
 
 
+def samples_text(run: Run) -> str:
+    seeds = str(run.evaluation.values.shape[0])
+    return seeds if not run.pooled else f"{seeds} over {len(run.pooled)} reset states"
+
+
+def last_evaluation(run: Run) -> int | None:
+    return None if run.evaluation.empty else int(run.evaluation.steps[-1])
+
+
+def last_evaluation_text(run: Run) -> str:
+    step = last_evaluation(run)
+    return f"`{run.path.name}/` {'none yet' if step is None else _steps(step)}"
+
+
+def pooling_note(task: str, run: Run, final: Final | None) -> str:
+    """What a pooled method's samples are and, where its reset states have run to different lengths,
+    how far it is drawn."""
+    note = f"{run_label(run)}, {task}: every seed of every reset state is one sample ({samples_text(run)})."
+    if len({last_evaluation(p) for p in run.pooled}) > 1:
+        drawn = "not drawn yet" if final is None else f"drawn up to {_steps(final.step)} env steps"
+        note += (
+            " Its reset states have run to different lengths (last evaluation: "
+            f"{', '.join(last_evaluation_text(p) for p in run.pooled)}): {drawn}, the last evaluation they all have."
+        )
+    return note
+
+
 def fig7_final_markdown(finals) -> str:
     rows = []
-    for task, method, run, final in finals:
-        name = method_label(method) + incomplete_mark(run)
+    for task, _, run, final in finals:
+        name = run_label(run) + incomplete_mark(run)
         if final is None:
-            rows.append([task, name, "–", "no evaluation yet", "–", str(run.evaluation.values.shape[0])])
+            rows.append([task, name, "–", "no evaluation yet", "–", samples_text(run)])
             continue
         ci = f"{_short(final.mean)} [{_short(final.low)}, {_short(final.high)}]"
         success = "–" if not np.isfinite(final.success) else f"{final.success:.0%}"
-        rows.append([task, name, _steps(final.step), ci, success, str(run.evaluation.values.shape[0])])
+        rows.append([task, name, _steps(final.step), ci, success, samples_text(run)])
     header = ["task", "method", "env steps", f"final measure, mean [{CONFIDENCE:.0%} CI]", "success rate", "seeds"]
-    return markdown_table(header, rows)
+    notes = [pooling_note(task, run, final) for task, _, run, final in finals if run.pooled]
+    return markdown_table(header, rows) + "".join(f"\n{note}\n" for note in notes)
 
 
 def fig7_final_csv(finals) -> str:
     rows = [
         [task, method, final.step, _number(final.mean), _number(final.low), _number(final.high),
-         _number(final.success), run.evaluation.values.shape[0], int(run.complete)]
+         _number(final.success), run.evaluation.values.shape[0], int(run.complete), pooled_count(run)]
         for task, method, run, final in finals
         if final is not None
     ]  # fmt: skip
-    header = ["task", "method", "step", "mean", "low", "high", "success", "n_seeds", "complete"]
+    header = ["task", "method", "step", "mean", "low", "high", "success", "n_seeds", "complete", "reset_states"]
     return csv_text(header, rows)
 
 
@@ -652,12 +814,16 @@ def write_fig5(by_task: dict[str, dict[str, Run]], out: Path, preferred: str) ->
 # ------------------------------------------------------------------------------------------------ report
 
 
+def run_directory_name(run: Run) -> str:
+    return run.method if run.reset_goal is None else f"{run.method}/{reset_state_dir(run.reset_goal)}"
+
+
 def runs_markdown(runs: list[Run]) -> str:
+    """One row per run directory: a reset controller's reset states each have theirs."""
     rows = [
-        [r.task, f"`{r.method}`", str(r.evaluation.values.shape[0] or r.training.values.shape[0]),
+        [r.task, f"`{run_directory_name(r)}`", str(r.evaluation.values.shape[0] or r.training.values.shape[0]),
          _steps(r.last_step), status(r)]
-        for task_runs in runs_by_task(runs).values()
-        for r in task_runs.values()
+        for r in in_figure_order(runs)
     ]  # fmt: skip
     return markdown_table(["task", "method", "seeds", "env steps so far", "status"], rows)
 
@@ -706,7 +872,7 @@ def report_markdown(sweep_dir: Path, runs, fig7_files, finals, fig4, fig5, prefi
 
 def render(runs: list[Run], sweep_dir: Path, out: Path, prefix: str, preferred: str) -> tuple[list[str], str]:
     """Every figure and table into `out`; the file names and summary.md's text."""
-    by_task = runs_by_task(runs)
+    by_task = runs_by_task(method_runs(runs))
     fig7_files = write_fig7(by_task, out)
     finals = fig7_finals(by_task)
     names = [n for files in fig7_files.values() for n in files]

@@ -7,11 +7,13 @@
     python -m experiments.sweep ... --resume --env-steps 400000 # and extend finished runs to 400 K steps
     python -m experiments.sweep ... --set iteration.turn_length=100  # any config field, in every run
 
-Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); `<out>/sweep.json` records the
-sweep's arguments, so a directory holding another sweep is refused. `--env-steps` (default: each
-task's budget in the profile) is a run's length, not its identity: a resumed sweep may raise it, and
-every run that has finished fewer steps goes on from its last checkpoint (on an accelerator lent for
-minutes at a time, a sweep can grow in chunks). The figures are written at the end.
+Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); a reset controller on a task with
+several reset states (the free object's three, which the paper averages) runs once toward each, in
+`<out>/<task>/<method>/reset_goal_<K>/`. `<out>/sweep.json` records the sweep's arguments, so a
+directory holding another sweep is refused. `--env-steps` (default: each task's budget in the
+profile) is a run's length, not its identity: a resumed sweep may raise it, and every run that has
+finished fewer steps goes on from its last checkpoint (on an accelerator lent for minutes at a time,
+a sweep can grow in chunks). The figures are written at the end.
 Every run spreads its seeds over all visible devices (and hosts); process 0 writes the files.
 """
 
@@ -22,30 +24,79 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 
 import envs
-from experiments import train
+from experiments import figures, train
 from experiments.profiles import PROFILES
 from r3l_jax import methods, sharding
 from r3l_jax.run_log import show_messages
 
 SWEEP_FILE = "sweep.json"
 FIGURES = ("4", "5", "7", "all")
+RESET_GOAL_KEY = train.FLAG_KEYS["reset_goal"]
 
 
-def planned_runs(tasks: list[str], method_names: list[str] | None, figures: str) -> list[tuple[str, str]]:
+def planned_runs(tasks: list[str], method_names: list[str] | None, figure: str) -> list[tuple[str, str]]:
     """(task, method) pairs: the methods asked for, else those the figures need."""
     if method_names:
         return [(task, method) for task in tasks for method in method_names]
     runs = []
-    if figures in ("7", "5", "all"):
+    if figure in ("7", "5", "all"):
         runs += [(task, method) for task in tasks for method in methods.FIG7_METHODS]
-    if figures in ("4", "all"):
+    if figure in ("4", "all"):
         fig4_task = "free_object" if "free_object" in tasks else tasks[0]
         runs += [(fig4_task, cell.name) for cell in methods.FIG4_CELLS]
     return list(dict.fromkeys(runs))
+
+
+class PlannedRun(NamedTuple):
+    task: str
+    method: str
+    reset_goal: int | None  # the reset state a reset controller learns toward; None: the config's own
+
+
+def reset_goals_to_run(task: str, method: str) -> list[int | None]:
+    """Every reset state of the task for a reset controller where it has several (the paper averages the
+    free object's three), else [None]: one run, toward reset state 0 where the method has one."""
+    count = figures.reset_state_count(task, method)
+    return list(range(count)) if count > 1 else [None]
+
+
+def runs_per_reset_state(runs: list[tuple[str, str]]) -> list[PlannedRun]:
+    """The sweep's runs: one per (task, method) and reset state to run (`reset_goals_to_run`)."""
+    return [PlannedRun(task, method, goal) for task, method in runs for goal in reset_goals_to_run(task, method)]
+
+
+def run_directory(out: Path, run: PlannedRun) -> Path:
+    """`<out>/<task>/<method>/`, with the reset state's own directory below it where the task has several.
+
+    Reset states go below the method's directory so that the method stays one directory to the figures
+    (they pool the reset states they find in it) while each reset state is a whole `experiments.train`
+    run directory that resumes by itself. A task with one reset state keeps `<task>/<method>/`, so
+    sweeps written before still resume and draw."""
+    method_dir = out / run.task / run.method
+    return method_dir if run.reset_goal is None else method_dir / figures.reset_state_dir(run.reset_goal)
+
+
+def run_name(run: PlannedRun) -> str:
+    return f"{run.task} {run.method}" + ("" if run.reset_goal is None else f" reset state {run.reset_goal}")
+
+
+def check_reset_state_layout(out: Path, runs: list[PlannedRun]) -> None:
+    """Refuse a method directory holding a run itself where this sweep runs each reset state below it:
+    sweeps before ran reset state 0 alone there, and a new run below it would hide inside the old one."""
+    for run in runs:
+        method_dir = out / run.task / run.method
+        if run.reset_goal is not None and (method_dir / train.CONFIG_FILE).exists():
+            moved = method_dir / figures.reset_state_dir(0)
+            raise train.RunError(
+                f"{method_dir} holds a run of one reset state, as sweeps wrote before they ran every reset state "
+                f"of {run.task}; to go on with it, move it to {moved}/ (`mv {method_dir} {method_dir}.old && "
+                f"mkdir {method_dir} && mv {method_dir}.old {moved}`; sweeps ran reset state 0), or delete it"
+            )
 
 
 def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
@@ -81,10 +132,11 @@ def finished_summary(run_dir: Path, env_steps: int) -> dict | None:
     return summary if done >= env_steps else None
 
 
-def run_arguments(args: argparse.Namespace, profile: str, task: str, method: str, run_dir: Path) -> list[str]:
+def run_arguments(args: argparse.Namespace, profile: str, run: PlannedRun, run_dir: Path) -> list[str]:
     """The `experiments.train` command line of one run of the sweep."""
-    argv = ["--task", task, "--method", method, "--seeds", str(args.seeds), "--out", str(run_dir)]
+    argv = ["--task", run.task, "--method", run.method, "--seeds", str(args.seeds), "--out", str(run_dir)]
     argv += ["--profile", profile, "--seed", str(args.seed)]
+    argv += [] if run.reset_goal is None else ["--reset-goal", str(run.reset_goal)]
     argv += ["--no-progress"] if args.no_progress else []
     argv += [] if args.env_steps is None else ["--env-steps", str(args.env_steps)]
     return argv + [word for setting in args.set for word in ("--set", setting)]
@@ -93,31 +145,33 @@ def run_arguments(args: argparse.Namespace, profile: str, task: str, method: str
 def run_sweep(args: argparse.Namespace) -> list[dict]:
     out = Path(args.out)
     profile = train.resolve_profile(args.profile)
-    runs = planned_runs(args.tasks, args.methods, args.figures)
+    pairs = planned_runs(args.tasks, args.methods, args.figures)
+    runs = runs_per_reset_state(pairs)
     configs = [  # every run's config first, so that a bad --set writes nothing
-        train.config_from_args(train.parse_args(run_arguments(args, profile, task, method, out / task / method)))
-        for task, method in runs
+        train.config_from_args(train.parse_args(run_arguments(args, profile, run, run_directory(out, run))))
+        for run in runs
     ]
-    record = {"seeds": args.seeds, "profile": profile, "runs": [list(r) for r in runs], "seed": args.seed}
+    # The (task, method) pairs, not their reset states: a sweep made before reset controllers ran every
+    # reset state is the same sweep, and resuming it runs the reset states it lacks.
+    record = {"seeds": args.seeds, "profile": profile, "runs": [list(r) for r in pairs], "seed": args.seed}
     if args.set:  # absent otherwise, so that sweeps made before --set existed still resume
         record["set"] = args.set
+    check_reset_state_layout(out, runs)
     check_sweep_dir(out, record, args.resume)
     summaries, start = [], time.perf_counter()
-    for index, ((task, method), config) in enumerate(zip(runs, configs)):
-        run_dir = out / task / method
+    for index, (run, config) in enumerate(zip(runs, configs)):
+        run_dir = run_directory(out, run)
         finished = finished_summary(run_dir, config.env_steps)
         if finished is not None:
-            print(f"[{index + 1}/{len(runs)}] {task} {method}: done already", flush=True)
+            print(f"[{index + 1}/{len(runs)}] {run_name(run)}: done already", flush=True)
             summaries.append(finished)
             continue
-        print(f"[{index + 1}/{len(runs)}] {task} {method} ({profile}, {args.seeds} seeds)", flush=True)
+        print(f"[{index + 1}/{len(runs)}] {run_name(run)} ({profile}, {args.seeds} seeds)", flush=True)
         resume = run_dir.exists() and any(run_dir.iterdir())
         summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos))
         elapsed = time.perf_counter() - start
         print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
     if sharding.is_writer():
-        from experiments import figures
-
         written = figures.write_figures(out)
         print(f"figures: {', '.join(str(p) for p in written)}")
     return summaries
@@ -141,6 +195,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     train.check_common_arguments(parser, args)
     if args.env_steps is not None and args.env_steps < 1:
         parser.error(f"--env-steps must be >= 1, got {args.env_steps}")
+    if RESET_GOAL_KEY in (setting.partition("=")[0].strip() for setting in args.set):
+        # Refused here: a run's own refusal points to --reset-goal, which a sweep does not take.
+        parser.error(
+            f"--set {RESET_GOAL_KEY}: a sweep runs a reset controller toward every reset state of its task; "
+            "experiments.train --reset-goal K runs one"
+        )
     return args
 
 

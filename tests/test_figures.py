@@ -1,5 +1,6 @@
 """`experiments.figures`: the bootstrap interval against known distributions, Fig. 4's threshold crossing,
-every output of a small synthetic sweep, and bad input refused with one message and nothing written."""
+every output of a small synthetic sweep, a reset controller's reset states pooled into one method, and bad
+input refused with one message and nothing written."""
 
 import csv
 import json
@@ -254,6 +255,84 @@ def test_out_dir_takes_everything(sweep, tmp_path):
     written = figures.write_figures(sweep, tmp_path / "elsewhere")
     assert written[-1] == tmp_path / "elsewhere" / "summary.md"
     assert "![Fig. 7, all tasks](fig7.png)" in written[-1].read_text()
+
+
+# ------------------------------------------------------------------------------------ reset states
+
+
+RESET_CONTROLLER = "free_object/reset_controller_vae"
+
+
+def final_evaluations(run_dir: Path) -> np.ndarray:
+    """Each seed's last evaluation measure, read straight from the run's metrics."""
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    last = [r for r in records if "eval/measure/seed_0" in r][-1]
+    return np.array([last[f"eval/measure/seed_{i}"] for i in range(SEEDS)])
+
+
+def test_reset_controller_is_one_method_over_seeds_of_every_reset_state(tmp_path):
+    sweep = tmp_path / "reset"
+    for goal, end in enumerate((0.3, 0.5, 0.7)):  # a reset state each, apart enough that pooling shows
+        write_run(sweep / RESET_CONTROLLER / f"reset_goal_{goal}", decaying(1, 0.1), decaying(1.0, end), 1000)
+    write_run(sweep / "valve/reset_controller_vae", decaying(2, 0.1), decaying(2.0, 0.5), 1000)  # one reset state
+    figures.write_figures(sweep)
+
+    samples = np.concatenate([final_evaluations(sweep / RESET_CONTROLLER / f"reset_goal_{g}") for g in range(3)])
+    rows = read_csv(sweep / "figures/fig7_free_object.csv")
+    assert {r["method"] for r in rows} == {"reset_controller_vae"}
+    assert {(r["n_seeds"], r["reset_states"]) for r in rows} == {(str(3 * SEEDS), "3")}
+    assert float(rows[-1]["mean"]) == pytest.approx(samples.mean())
+    final = {r["task"]: r for r in read_csv(sweep / "figures/fig7_final.csv")}
+    assert float(final["free_object"]["mean"]) == pytest.approx(samples.mean())
+    assert (final["free_object"]["n_seeds"], final["free_object"]["complete"]) == (str(3 * SEEDS), "1")
+    assert (final["valve"]["n_seeds"], final["valve"]["reset_states"]) == (str(SEEDS), "")
+    table = (sweep / "figures/fig7_final.md").read_text()
+    assert "| free_object | Reset Controller + VAE (mean of 3 reset states) | 1,000 |" in table
+    assert "| valve | Reset Controller + VAE | 1,000 |" in table and "different lengths" not in table
+    summary = (sweep / "summary.md").read_text()
+    assert "| free_object | `reset_controller_vae/reset_goal_2` | 3 | 1,000 | complete |" in summary
+
+
+def test_reset_states_run_to_different_lengths_or_not_at_all(tmp_path):
+    sweep = tmp_path / "reset"
+    write_run(sweep / RESET_CONTROLLER / "reset_goal_0", decaying(1, 0.1), decaying(1.0, 0.3), 2000)
+    write_run(sweep / RESET_CONTROLLER / "reset_goal_2", decaying(1, 0.1), decaying(1.0, 0.7), 1000, complete=False)
+    figures.write_figures(sweep)  # reset state 1 has not started
+
+    rows = read_csv(sweep / "figures/fig7_free_object.csv")
+    assert int(rows[-1]["step"]) == 1000 and rows[-1]["n_seeds"] == str(2 * SEEDS)
+    final = read_csv(sweep / "figures/fig7_final.csv")[0]
+    assert (final["step"], final["complete"], final["reset_states"]) == ("1000", "0", "2")
+    table = (sweep / "figures/fig7_final.md").read_text()
+    assert "Reset Controller + VAE (2 of 3 reset states) (incomplete) | 1,000 |" in table
+    assert "`reset_goal_0/` 2,000, `reset_goal_2/` 1,000): drawn up to 1,000 env steps" in table
+    assert "drawn up to 1,000 env steps" in (sweep / "summary.md").read_text()
+
+
+def test_a_run_in_the_free_objects_method_directory_is_one_of_three_reset_states(tmp_path):
+    sweep = tmp_path / "before"  # as sweeps wrote it before they ran every reset state
+    write_run(sweep / RESET_CONTROLLER, decaying(1, 0.1), decaying(1.0, 0.3), 500)
+    figures.write_figures(sweep)
+    assert "Reset Controller + VAE (1 of 3 reset states) (incomplete)" in (sweep / "figures/fig7_final.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "layout, message",
+    [
+        (("free_object/reset_controller_vae/reset_goal_3",), "has 3 reset states, no reset state 3"),
+        (("valve/r3l/reset_goal_0",), "r3l on valve has 0 reset states"),
+        ((RESET_CONTROLLER, RESET_CONTROLLER + "/reset_goal_1"), "holds a run of its own beside its reset states'"),
+    ],
+)
+def test_reset_states_it_cannot_place_one_message_nothing_written(tmp_path, capsys, layout, message):
+    sweep = tmp_path / "bad"
+    for run_dir in layout:
+        write_run(sweep / run_dir, decaying(1, 0.1), decaying(1.0, 0.3), 500)
+    before = sorted(tmp_path.rglob("*"))
+    assert figures.main([str(sweep)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1
+    assert sorted(tmp_path.rglob("*")) == before
 
 
 # ------------------------------------------------------------------------------------------- bad input

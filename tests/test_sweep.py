@@ -1,12 +1,14 @@
 """`python -m experiments.sweep` in the smoke profile: every output file, --resume redoes nothing
 finished, a larger --env-steps extends finished runs, and a directory holding another sweep is
-refused untouched."""
+refused untouched; a reset controller runs once per reset state of its task."""
 
 import json
 
 import numpy as np
+import pytest
 
-from experiments import sweep
+import envs
+from experiments import sweep, train
 
 METHODS = ("sac_state_vice_reset_free", "sac_state_true_resets")
 
@@ -68,3 +70,43 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
     summary_path.write_text(summary_path.read_text()[:20])
     assert sweep.main(args(out, "--resume", "--env-steps", "40")) == 1
     assert f"{summary_path} is unreadable" in capsys.readouterr().err
+
+
+def test_reset_controller_runs_toward_every_reset_state_of_its_task(tmp_path):
+    planned = sweep.runs_per_reset_state(sweep.planned_runs(list(envs.TASKS), None, "7"))
+    reset_controller = [r for r in planned if r.method == "reset_controller_vae"]
+    per_task = {task: [r for r in reset_controller if r.task == task] for task in envs.TASKS}
+    assert {task: len(runs) for task, runs in per_task.items()} == {"valve": 1, "beads": 1, "free_object": 3}
+    assert len(envs.TASKS["free_object"].reset_goals) == 3
+    assert sum(r.method == "r3l" for r in planned) == 3  # every other method runs once per task
+
+    runs = [*per_task["valve"], *per_task["free_object"]]
+    method_dir = tmp_path / "free_object" / "reset_controller_vae"
+    assert [sweep.run_directory(tmp_path, r) for r in runs] == [
+        tmp_path / "valve" / "reset_controller_vae",  # as sweeps wrote it before, so they still resume
+        *(method_dir / f"reset_goal_{goal}" for goal in range(3)),
+    ]
+    parsed = sweep.parse_args(["--profile", "smoke"])
+    argvs = [sweep.run_arguments(parsed, "smoke", r, sweep.run_directory(tmp_path, r)) for r in runs]
+    configs = [train.config_from_args(train.parse_args(argv)) for argv in argvs]
+    assert [c.iteration.reset_goal for c in configs] == [0, 0, 1, 2]
+
+
+def test_a_run_of_one_reset_state_in_the_method_directory_is_refused_untouched(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    method_dir = out / "free_object" / "reset_controller_vae"  # where sweeps ran reset state 0 alone
+    method_dir.mkdir(parents=True)
+    (method_dir / "config.json").write_text("{}")
+    before = sorted(tmp_path.rglob("*"))
+    argv = ["--seeds", "1", "--tasks", "free_object", "--methods", "reset_controller_vae", "--profile", "smoke"]
+    assert sweep.main([*argv, "--out", str(out), "--resume"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.splitlines()) == 1
+    assert f"move it to {method_dir / 'reset_goal_0'}/" in err
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_a_sweep_sets_no_reset_state(capsys):
+    with pytest.raises(SystemExit):
+        sweep.parse_args(["--set", "iteration.reset_goal=1"])
+    assert "a sweep runs a reset controller toward every reset state of its task" in capsys.readouterr().err
