@@ -52,6 +52,7 @@ ADDED_FIELDS = {
     "iteration.vice_cadence": "cycle",
     "iteration.reward_obs": "pixels",
     "iteration.learner.sac.critic_layer_norm": False,
+    "iteration.learner.sac.n_step": 1,
     "iteration.learner.vice.obs": None,
     "iteration.learner.extrinsic_reward_centering": False,
 }
