@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -164,27 +165,25 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
         _per_seed(lambda p, b, r, k: updates.sac(p.sac, b, r, k)[0]), forward, samples, no_reward, keys
     )
     if forward.vice is not None:
+
+        def classifier_step(train: ts.TrainState, key: jax.Array):
+            encode = (
+                functools.partial(vae.encode, networks.vae, train.vae.params) if config.rewards_read_latent else None
+            )
+            batch_size = learner.vice.batch_size
+            policy = train.forward
+            return it.classifier_step(
+                updates.vice, policy.vice, goals.forward, replay, policy.replay, batch_size, key, encode
+            )[0]
+
         parts["VICE training"] = _classifier_steps_per_env_step(config) * timed(
-            _per_seed(lambda t, k: _classifier_step(iteration, updates, t, goals.forward, k)), state.train, keys
+            _per_seed(classifier_step), state.train, keys
         )
     role = config.method_spec.forward
     update = ts.make_policy_update(networks, learner, replay, ts.RewardWeights(role.extrinsic_weight, role.rnd_weight))
     # The replay is read, not written: leaving it out of the outputs keeps a copy of it out of the time.
     policy_step = _per_seed(lambda p, k: update(p, k)[0].replace(replay=None))
     return {"renderer": env.renderer, "ms": parts, "task_policy_update_ms": timed(policy_step, forward, keys)}
-
-
-def _classifier_step(iteration: it.Iteration, updates: ts.Updates, train: ts.TrainState, goals: dict, key):
-    """One step of the task policy's classifier, as the cycle takes it: goal examples (encoded by
-    the VAE where the classifier reads latents) against as many replay observations."""
-    config, learner = iteration.config, iteration.learner
-    key_goal, key_negative, key_update = jax.random.split(key, 3)
-    n = learner.vice.batch_size
-    positives = {"pixels": goals["pixels"][jax.random.randint(key_goal, (n,), 0, goals["pixels"].shape[0])]}
-    if config.rewards_read_latent:
-        positives = {"latent": vae.encode(iteration.networks.vae, train.vae.params, positives["pixels"])}
-    negatives = iteration.replay.sample(train.forward.replay, key_negative, n)["obs"]
-    return updates.vice(train.forward.vice, positives, negatives, key_update)[0]
 
 
 def main() -> None:

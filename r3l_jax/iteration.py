@@ -49,7 +49,7 @@ import envs
 from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, ObsSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
-from r3l_jax.replay import Replay, make_replay
+from r3l_jax.replay import Replay, ReplayState, make_replay
 
 # The authors' frozen VAE per task (latent size, beta): facts section 4.5.
 VAE_SIZES = {"valve": (16, 0.5), "beads": (16, 1.0), "free_object": (32, 0.5)}
@@ -412,14 +412,13 @@ def make_iteration(
             if role.extrinsic != "vice":
                 continue
             examples = goals.forward if role.goal == "task" else goals.second
-            key_goal, key_negative, key_update = jax.random.split(step_key, 3)
-            pick = jax.random.randint(key_goal, (batch,), 0, jax.tree.leaves(examples)[0].shape[0])
-            positives = jax.tree.map(lambda x, pick=pick: x[pick], examples)
-            if config.rewards_read_latent:
-                positives = {"latent": vae.encode(networks.vae, train.vae.params, positives["pixels"])}
-            negatives = replay.sample(replay_of(train, name), key_negative, batch)["obs"]
+            encode = (
+                functools.partial(vae.encode, networks.vae, train.vae.params) if config.rewards_read_latent else None
+            )
             policy = getattr(train, name)
-            classifier, step_metrics = vice_update(policy.vice, positives, negatives, key_update)
+            classifier, step_metrics = classifier_step(
+                vice_update, policy.vice, examples, replay, replay_of(train, name), batch, step_key, encode
+            )
             train = train.replace(**{name: policy.replace(vice=classifier)})
             metrics.update(_prefixed(name, step_metrics))
         return run.replace(train=train.replace(key=key)), metrics
@@ -505,6 +504,28 @@ def make_iteration(
         env_steps_per_cycle=H * E * len(roles),
         program=program,
     )
+
+
+def classifier_step(
+    vice_update: Callable,
+    classifier: vice.VICEState,
+    examples: dict,
+    replay: Replay,
+    buffer: ReplayState,
+    batch_size: int,
+    key: jax.Array,
+    encode: Callable | None = None,
+) -> tuple[vice.VICEState, dict]:
+    """One classifier step: `batch_size` goal examples drawn from `examples` against as many
+    observations of `buffer`. `encode` maps the examples' pixels to the latent the classifier reads
+    (the frozen VAE's, with rewards on latents); None, it reads them as they are."""
+    key_goal, key_negative, key_update = jax.random.split(key, 3)
+    pick = jax.random.randint(key_goal, (batch_size,), 0, jax.tree.leaves(examples)[0].shape[0])
+    positives = jax.tree.map(lambda x: x[pick], examples)
+    if encode is not None:
+        positives = {"latent": encode(positives["pixels"])}
+    negatives = replay.sample(buffer, key_negative, batch_size)["obs"]
+    return vice_update(classifier, positives, negatives, key_update)
 
 
 def _policy_rollout(iteration: Iteration, env: envs.Env, train: ts.TrainState, key: jax.Array, starts: jax.Array):

@@ -11,6 +11,7 @@ are `None`, which is an empty pytree. The iteration adds the environment state b
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -176,7 +177,6 @@ def make_policy_update(
     updates = make_updates(networks, config)
     vice_reward = None if networks.vice is None else vice.make_reward(networks.vice, config)
     rnd_error = None if networks.rnd is None else rnd.make_error(networks.rnd)
-    scale_args = {"coefficient": config.reward_scale_coefficient, "floor": config.reward_scale_floor}
     n_step, batch_size = config.sac.n_step, config.sac.batch_size
 
     def update(
@@ -187,36 +187,23 @@ def make_policy_update(
         batch = replay.sample(replay_state, key_sample, batch_size, n_step)
         later = batch.pop("later", None)
         reward, after, metrics = jnp.zeros(batch_size), jnp.zeros((n_step - 1, batch_size)), {}
-        extrinsic_scale, rnd_scale = policy.extrinsic_reward_scale, policy.rnd_reward_scale
-        extrinsic_mean, rnd_state = policy.extrinsic_reward_mean, policy.rnd
-        # With n-step returns, the steps after t are scored as step t is (the classifier, the
-        # predictor before its step, the scales from before this batch), but update nothing.
+        extrinsic_scale, extrinsic_mean = policy.extrinsic_reward_scale, policy.extrinsic_reward_mean
+        rnd_state, rnd_scale = policy.rnd, policy.rnd_reward_scale
         if weights.extrinsic:
-            raw = batch["reward"] if policy.vice is None else vice_reward(policy.vice.params, batch["obs"])
-            raw_after = None
-            if later is not None:
-                raw_after = (
-                    later["reward"]
-                    if policy.vice is None
-                    else over_steps(lambda obs: vice_reward(policy.vice.params, obs), later["obs"])
-                )
-            if extrinsic_mean is not None:
-                shift = extrinsic_mean.mean
-                raw, extrinsic_mean = center(extrinsic_mean, raw, config.reward_scale_coefficient)
-                raw_after = None if raw_after is None else raw_after - shift
-            if raw_after is not None:
-                after = after + weights.extrinsic * normalize(extrinsic_scale, raw_after, **scale_args)[0]
-            extrinsic, extrinsic_scale = normalize(extrinsic_scale, raw, **scale_args)
+            extrinsic, extrinsic_after, extrinsic_scale, extrinsic_mean = extrinsic_rewards(
+                policy, vice_reward, batch, later, config
+            )
             reward, metrics["reward/extrinsic"] = reward + weights.extrinsic * extrinsic, jnp.mean(extrinsic)
+            if extrinsic_after is not None:
+                after = after + weights.extrinsic * extrinsic_after
         if policy.rnd is not None:
-            if later is not None:
-                params = (policy.rnd.predictor_params, policy.rnd.target_params)
-                error_after = over_steps(lambda obs: rnd_error(*params, obs), later["obs"])
-                after = after + weights.rnd * rnd.intrinsic_reward(rnd_scale, error_after, config)[0]
-            rnd_state, error, rnd_metrics = updates.rnd(policy.rnd, batch["obs"])
-            intrinsic, rnd_scale = rnd.intrinsic_reward(rnd_scale, error, config)
+            intrinsic, intrinsic_after, rnd_state, rnd_scale, rnd_metrics = rnd_rewards(
+                policy, updates.rnd, rnd_error, batch, later, config
+            )
             reward, metrics["reward/rnd"] = reward + weights.rnd * intrinsic, jnp.mean(intrinsic)
             metrics.update(rnd_metrics)
+            if intrinsic_after is not None:
+                after = after + weights.rnd * intrinsic_after
         if later is not None:
             reward = reward + discounted_sum(after, later["valid"], config.sac.discount)
         if vae_params is not None:
@@ -234,6 +221,48 @@ def make_policy_update(
         return new_policy, metrics
 
     return update
+
+
+# With n-step returns, the steps after t (`later`, leaves [n - 1, batch, ...]) are scored as step t
+# is (the classifier, the predictor before its step, the running statistics from before this
+# batch), but update nothing.
+
+
+def extrinsic_rewards(
+    policy: PolicyState, vice_reward: Callable | None, batch: dict, later: dict | None, config: Config
+) -> tuple[jax.Array, jax.Array | None, RunningScale, RunningMean | None]:
+    """r_ext of the batch's s_t and of the later steps (None without them), normalised: the
+    classifier's logit where the policy has one, else the true reward stored in the replay; with
+    centring, less the running mean; divided by the running std. Also the updated std and mean."""
+    if policy.vice is None:
+        raw, raw_after = batch["reward"], None if later is None else later["reward"]
+    else:
+        score = functools.partial(vice_reward, policy.vice.params)
+        raw, raw_after = score(batch["obs"]), None if later is None else over_steps(score, later["obs"])
+    mean = policy.extrinsic_reward_mean
+    if mean is not None:
+        shift = mean.mean
+        raw, mean = center(mean, raw, config.reward_scale_coefficient)
+        raw_after = None if raw_after is None else raw_after - shift
+    scale_args = {"coefficient": config.reward_scale_coefficient, "floor": config.reward_scale_floor}
+    after = None if raw_after is None else normalize(policy.extrinsic_reward_scale, raw_after, **scale_args)[0]
+    extrinsic, scale = normalize(policy.extrinsic_reward_scale, raw, **scale_args)
+    return extrinsic, after, scale, mean
+
+
+def rnd_rewards(
+    policy: PolicyState, rnd_update: Callable, rnd_error: Callable, batch: dict, later: dict | None, config: Config
+) -> tuple[jax.Array, jax.Array | None, rnd.RNDState, RunningScale, dict]:
+    """The RND bonus of the batch's s_t and of the later steps (None without them), one predictor
+    step on s_t, the updated scale and the step's metrics."""
+    after = None
+    if later is not None:
+        params = (policy.rnd.predictor_params, policy.rnd.target_params)
+        error_after = over_steps(lambda obs: rnd_error(*params, obs), later["obs"])
+        after = rnd.intrinsic_reward(policy.rnd_reward_scale, error_after, config)[0]
+    rnd_state, error, metrics = rnd_update(policy.rnd, batch["obs"])
+    intrinsic, scale = rnd.intrinsic_reward(policy.rnd_reward_scale, error, config)
+    return intrinsic, after, rnd_state, scale, metrics
 
 
 def over_steps(score: Callable[[Any], jax.Array], obs: Any) -> jax.Array:

@@ -91,11 +91,7 @@ def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
     replay = make_replay(one_step, {"action": jnp.zeros(9)}, capacity=10, segment_length=5, num_envs=2)
     vae_state = vae.init(networks.vae, jax.random.key(1))
     state = ts.make_train_state(networks, config, replay, jax.random.key(0), vae_state=vae_state)
-    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
-    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
-    forward = state.forward.replace(
-        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))})
-    )
+    forward = with_one_turn(state.forward, replay)
     update = jax.jit(ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0)))
     new_forward, metrics = update(forward, jax.random.key(3), state.vae.params)
     for name in ("reward/extrinsic", "reward/rnd", "rnd/loss", "sac/critic_loss", "replay/nonfinite"):
@@ -109,16 +105,19 @@ def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
     )
 
 
+def with_one_turn(policy: ts.PolicyState, replay) -> ts.PolicyState:
+    """`policy` with one turn of 5 steps of random pixels, in each of 2 envs, in its replay."""
+    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    return policy.replace(replay=replay.add(policy.replay, observations, {"action": jnp.zeros((5, 2, 9))}))
+
+
 def test_reward_composition_matches_a_hand_computation(built):
     """r = c_ext * logit / s_ext + c_rnd * e(s) / s_RND on the batch's s_t, with the scales from before."""
     networks, replay, make = built
     state = make(jax.random.key(0))
-    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
-    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
-    forward = state.forward.replace(
-        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))}),
-        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)),
-        rnd_reward_scale=RunningScale(jnp.float32(4.0)),
+    forward = with_one_turn(state.forward, replay).replace(
+        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)), rnd_reward_scale=RunningScale(jnp.float32(4.0))
     )
     weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
     key = jax.random.key(3)
@@ -138,12 +137,8 @@ def test_n_step_return_sums_the_turns_rewards_scored_as_step_t(built):
     networks, replay, make = built
     config = dataclasses.replace(CONFIG, sac=dataclasses.replace(CONFIG.sac, n_step=3))
     state = make(jax.random.key(0))
-    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
-    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
-    forward = state.forward.replace(
-        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))}),
-        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)),
-        rnd_reward_scale=RunningScale(jnp.float32(4.0)),
+    forward = with_one_turn(state.forward, replay).replace(
+        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)), rnd_reward_scale=RunningScale(jnp.float32(4.0))
     )
     weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
     key = jax.random.key(3)
@@ -168,12 +163,8 @@ def test_extrinsic_centering_subtracts_the_running_mean_from_before_the_batch(bu
     networks, replay, _ = built
     config = dataclasses.replace(CONFIG, extrinsic_reward_centering=True)
     state = jax.jit(lambda key: ts.make_train_state(networks, config, replay, key))(jax.random.key(0))
-    pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
-    observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
-    forward = state.forward.replace(
-        replay=replay.add(state.forward.replay, observations, {"action": jnp.zeros((5, 2, 9))}),
-        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)),
-        extrinsic_reward_mean=RunningMean(jnp.float32(3.0)),
+    forward = with_one_turn(state.forward, replay).replace(
+        extrinsic_reward_scale=RunningScale(jnp.float32(2.0)), extrinsic_reward_mean=RunningMean(jnp.float32(3.0))
     )
     key = jax.random.key(3)
     update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=0.0))
