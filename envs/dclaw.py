@@ -43,6 +43,8 @@ CONTROL_PERIOD = 0.1  # s (10 Hz)
 MAX_TARGET_STEP = MAX_JOINT_SPEED * CONTROL_PERIOD
 
 RESET_POSE = np.tile([0.0, -math.pi / 3, math.pi / 3], 3).astype(np.float32)
+# The normalized action that commands the reset pose.
+RESET_ACTION = RESET_POSE / COMMAND_HALF_RANGE
 
 FINGER_RGBA = "0.75 0.75 0.78 1"
 TIP_RGBA = "0.15 0.15 0.17 1"

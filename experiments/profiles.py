@@ -6,20 +6,22 @@ Profiles:
   4 M env steps per run (facts section 4.10) but their run lengths are not published; 1 M for the
   two fixed-base tasks and 2 M for the free object (the task the paper calls hardest, Fig. 4) are
   a quarter and a half of that cap.
-- `cpu`: what a 2-core CPU can run for the valve's five Fig. 7 methods with 10 seeds in under 3
-  hours (measured: `python -m experiments.sweep --seeds 10 --tasks valve --profile cpu` took 79
-  minutes, from 10 minutes for VICE + VAE to 23 for R3L without VAE; Fig. 4's eight cells on the
-  free object with 3 seeds took 63 minutes, 3 to 14 per cell). Every change from
-  `paper`: 16x16 images instead of 32x32 (a quarter of the render and conv work; the valve's angle,
-  the beads and the object's pose stay legible, see `envs.show`), conv trunks of 16 filters instead
-  of 64, MLPs of 128 units instead of 512, a SAC batch of 128 and VICE and RND batches of 64, a
-  100 K replay, a VAE of 32 filters pretrained for 2,000 steps on 2,000 images, and 15 K env steps
-  per seed (30 K for the free object). On a 2-core CPU the SAC MLPs, not the convs, were the
-  largest cost (16 ms per seed-update at 256 units), hence the narrower MLPs. The comparison keeps
-  its structure (the same learners, rewards, alternation and evaluation), but 15 K steps is 1.5 %
-  of a paper run: SAC from the valve's state with the true reward and episodic resets needs about
-  25 K steps to succeed from most starts, so methods that need the paper's budget to separate
-  will not separate here.
+- `cpu`: for a 2-core CPU. Sizes changed from `paper`: 16x16 images instead of 32x32 (a quarter
+  of the render and conv work; the valve's angle, the beads and the object's pose stay legible,
+  see `envs.show`), conv trunks of 16 filters instead of 64, MLPs of 128 units instead of 512 (the
+  SAC MLPs, not the convs, were the largest cost on 2 cores: 16 ms per seed-update at 256 units),
+  a SAC batch of 128 and VICE and RND batches of 64, a 100 K replay, a VAE of 32 filters
+  pretrained for 2,000 steps on 2,000 images.
+  Three options beyond the paper, applied to every method alike, make it learn (measured on the
+  valve, R3L, 3 seeds: `experiments/results/valve_options_cpu_2core/`): the VICE classifier and
+  RND read the frozen VAE's latent (`reward_obs="latent"`: no convolution in any update, 1.80x
+  the env steps/s at 3 seeds, `benchmarks/results/train_throughput_latent_cpu_2core.txt`; methods
+  without a VAE keep pixels), and 3-step returns with LayerNorm critics (0.43 against 1.44 rad at
+  90 K env steps without them).
+  Budgets: the valve's 150 K env steps per seed are where R3L is within 15 degrees from 7.3, 8.0
+  and 7.7 of the 8 starts at its last three evaluations (130, 140 and 150 K) in the same results.
+  The beads' 15 K and the free object's 30 K are still the budgets cut to a time (the valve's five
+  methods with 10 seeds in 79 minutes, before the options), at which no method learns.
 - `smoke`: toy sizes that run in seconds, for tests; never for results.
 """
 
@@ -53,6 +55,7 @@ ADDED_FIELDS = {
     "iteration.reward_obs": "pixels",
     "iteration.learner.sac.critic_layer_norm": False,
     "iteration.learner.sac.n_step": 1,
+    "iteration.handover_finger_reset": 0,
     "iteration.learner.vice.obs": None,
     "iteration.learner.extrinsic_reward_centering": False,
 }
@@ -79,7 +82,7 @@ class RunConfig:
 # their actual run lengths are not published.
 _STEPS = {
     "paper": {"valve": 1_000_000, "beads": 1_000_000, "free_object": 2_000_000},
-    "cpu": {"valve": 15_000, "beads": 15_000, "free_object": 30_000},
+    "cpu": {"valve": 150_000, "beads": 15_000, "free_object": 30_000},
 }
 
 
@@ -92,7 +95,9 @@ def _cpu_learner(task: str) -> Config:
     convs = (16, 16, 16)
     return dataclasses.replace(
         base,
-        sac=dataclasses.replace(base.sac, conv_filters=convs, hidden=(128, 128), batch_size=128),
+        sac=dataclasses.replace(
+            base.sac, conv_filters=convs, hidden=(128, 128), batch_size=128, n_step=3, critic_layer_norm=True
+        ),
         vice=dataclasses.replace(base.vice, conv_filters=convs, hidden=(128,), batch_size=64),
         rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(128,), embedding_dim=64, batch_size=64),
         vae=dataclasses.replace(base.vae, conv_filters=(32, 32, 32), deconv_filters=(32, 32, 32), batch_size=128),
@@ -114,7 +119,7 @@ def make_run_config(profile: str, task: str, method: str, **iteration_overrides)
     defaults = (
         {"replay_capacity": 500_000}
         if profile == "paper"
-        else {"replay_capacity": 100_000, "image_size": CPU_IMAGE_SIZE}
+        else {"replay_capacity": 100_000, "image_size": CPU_IMAGE_SIZE, "reward_obs": "latent"}
     )
     iteration = IterationConfig(task=task, method=method, learner=learner, **(defaults | iteration_overrides))
     steps = _STEPS[profile][task]

@@ -16,7 +16,7 @@ engine steps the physics on a host thread (`overlap_physics`; the numbers are th
 
 The environment is never reset unless the method is episodic (then before every turn of the
 task policy, so an episode is one turn of H steps and the replay's segments never straddle a
-reset). Metrics are the means over the cycle's steps, returned once per call.
+reset); `handover_finger_reset` moves only the claw back to its reset pose before every turn. Metrics are the means over the cycle's steps, returned once per call.
 
 How the program is cut: the whole cycle is one jitted program (a `lax.scan` of H steps per turn)
 on every backend. With `lax.conv` kernels, XLA:CPU ran convolution gradients inside a rolled loop
@@ -46,6 +46,7 @@ from flax import struct
 from jax.sharding import Mesh
 
 import envs
+from envs import dclaw
 from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, ObsSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
@@ -93,6 +94,11 @@ class IterationConfig:
     # fingers touching only the object ("object", every run made before the claw collided) resumes
     # only as that.
     contacts: Literal["claw", "object"] = "claw"
+    # Env steps, at the start of every turn of a reset-free method, that command the claw's reset
+    # pose while the object stays where it is: the authors' reset-free valve and free object sent
+    # it for 15 steps at every handover (their beads, none). Beyond Algorithm 1, and 0 (off) by
+    # default. Those steps enter no replay and count as no env steps, as they were not samples there.
+    handover_finger_reset: int = 0
     # Which of the task's reset states a reset controller learns toward (`envs.Task.reset_goals`).
     reset_goal: int = 0
     program: Literal["cycle", "step"] = "cycle"
@@ -107,8 +113,9 @@ class IterationConfig:
         for name in ("turn_length", "num_envs", "updates_per_step", "replay_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.vice_steps < 0:
-            raise ValueError(f"vice_steps must be >= 0, got {self.vice_steps}")
+        for name in ("vice_steps", "handover_finger_reset"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name, choices in (
             ("program", ("cycle", "step")),
             ("vice_cadence", ("turn", "cycle")),
@@ -387,12 +394,19 @@ def make_iteration(
         return RunState(train, next_env, segment, run.turn_step + 1), {**metrics, **measures}
 
     def begin_turn(run: RunState, name: str) -> RunState:
-        if method.resets != "episodic" or name != "forward":
+        if method.resets != "episodic":
+            return run.replace(env=reset_fingers(run.env)) if config.handover_finger_reset else run
+        if name != "forward":
             return run
         key, key_start, key_state = jax.random.split(run.train.key, 3)
         starts = jax.vmap(env.task.sample_start)(jax.random.split(key_start, E))
         env_state = jax.vmap(env.reset_to)(jax.random.split(key_state, E), starts)
         return run.replace(env=env_state, train=run.train.replace(key=key))
+
+    def reset_fingers(env_state: envs.State) -> envs.State:
+        reset_action = jnp.broadcast_to(jnp.asarray(dclaw.RESET_ACTION), (E, env.action_size))
+        step = jax.vmap(env.step)
+        return jax.lax.fori_loop(0, config.handover_finger_reset, lambda _, s: step(s, reset_action), env_state)
 
     def end_turn(run: RunState, name: str) -> RunState:
         """The state the turn ended in completes the segment, which enters the policy's replay."""

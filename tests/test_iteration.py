@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs import dclaw
 from envs import goals as goal_data
 from r3l_jax import counters, methods, vae
 from r3l_jax import iteration as it
@@ -165,6 +166,8 @@ def test_bad_iteration_settings_are_named():
         dataclasses.replace(small_config("vice"), task="cube")
     with pytest.raises(ValueError, match="turn_length must be >= 1"):
         it.IterationConfig(turn_length=0)
+    with pytest.raises(ValueError, match="handover_finger_reset must be >= 0, got -1"):
+        small_config("r3l", handover_finger_reset=-1)
 
 
 def test_reward_weights_scale_only_the_terms_a_method_gives_each_policy():
@@ -228,3 +231,25 @@ def test_unknown_choices_of_the_iteration_are_named():
         small_config("r3l", vice_cadence="epoch")
     with pytest.raises(ValueError, match="reward_obs must be one of pixels, latent"):
         small_config("r3l", reward_obs="state")
+
+
+def test_a_handover_finger_reset_brings_the_claw_to_its_reset_pose_before_every_turn(examples):
+    """Every turn starts with the claw settled at its commanded reset pose, wherever the last turn
+    left it; those steps are not counted. Off, a turn starts where the last one ended."""
+    turns, env_steps = {}, {}
+    for reset_steps in (0, 15):
+        iteration, state, goals = start(small_config("sac_true", handover_finger_reset=reset_steps), examples)
+        for _ in range(2):
+            state, _ = iteration.cycle(state, goals)
+        turns[reset_steps] = {
+            k: np.asarray(v)[:, :2, ..., 0, :] for k, v in state.train.forward.replay.observations.items()
+        }
+        env_steps[reset_steps] = counters.to_int(jax.tree.map(lambda x: x[0], state.train.env_steps))
+    off, on = turns[0]["claw_qpos"], turns[15]["claw_qpos"]
+    np.testing.assert_array_equal(off[:, 1, 0], off[:, 0, H])
+    # Settled under gravity a few hundredths of a radian below the pose the servos command.
+    np.testing.assert_allclose(on[:, :, 0], np.broadcast_to(dclaw.RESET_POSE, on[:, :, 0].shape), atol=0.05)
+    np.testing.assert_allclose(on[:, 1, 0], on[:, 0, 0], atol=1e-3)
+    assert np.abs(on[:, 0, H] - dclaw.RESET_POSE).max() > 0.3  # the policy moved the claw in between
+    np.testing.assert_allclose(turns[15]["last_action"][:, 1, 0], np.broadcast_to(dclaw.RESET_ACTION, (SEEDS, 9)))
+    assert env_steps[0] == env_steps[15] == 2 * H
