@@ -2,7 +2,8 @@
 
     python -m benchmarks.train_throughput [--seeds 1 10] [--method r3l] [--profile paper] [--cycles 3]
                                           [--conv-impls patches mixed] [--conv-dtypes float32 bfloat16]
-                                          [--physics-overlap on off]
+                                          [--physics-overlap on off] [--reward-obs pixels latent]
+                                          [--variant iteration.learner.sac.batch_size=64 ...]
                                           [--out train_throughput.json]
 
 Columns, measured side by side in one run on the same machine:
@@ -14,8 +15,9 @@ Python-driven run per seed, one after another (the 1-seed `step` row), by env st
 the seeds. And, to say where the time goes, the parts of one env step at the same batch: the
 physics alone, the render alone and one update of the task policy (all seeds vmapped). Each
 `--conv-impls` (`Config.conv_impl`), `--conv-dtypes` (`Config.conv_dtype`) and `--physics-overlap`
-(`IterationConfig.overlap_physics`: the updates run while the C engine steps, or after it) is
-measured in turn.
+(`IterationConfig.overlap_physics`: the updates run while the C engine steps, or after it),
+`--reward-obs` (`IterationConfig.reward_obs`) and `--variant` (any other settings, by their dotted
+keys, e.g. a narrower SAC) is measured in turn.
 The VAE is freshly initialised rather than pretrained: throughput does not depend on its weights.
 """
 
@@ -34,6 +36,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 import envs
+from experiments import overrides
 from experiments.profiles import PROFILES, make_run_config
 from r3l_jax import counters, sharding, vae, vice
 from r3l_jax import iteration as it
@@ -199,7 +202,18 @@ def main() -> None:
     parser.add_argument("--conv-dtypes", nargs="+", default=["float32"], choices=CONV_DTYPES)
     parser.add_argument("--physics-overlap", nargs="+", default=["on"], choices=["on", "off"])
     parser.add_argument(
-        "--reward-obs", nargs="+", default=["pixels"], choices=["pixels", "latent"], help="IterationConfig.reward_obs"
+        "--reward-obs",
+        nargs="+",
+        choices=["pixels", "latent"],
+        help="IterationConfig.reward_obs (default: the profile's)",
+    )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="another learner, timed beside the profile's: its settings, as experiments.train's --set",
     )
     parser.add_argument("--out")
     args = parser.parse_args()
@@ -207,11 +221,18 @@ def main() -> None:
         parser.error("--seeds and --cycles must be >= 1")
     config = make_run_config(args.profile, args.task, args.method).iteration
     config = dataclasses.replace(config, replay_capacity=args.replay_capacity)
+    settings = [()] + [tuple(variant) for variant in args.variant]
+    try:
+        for assignments in settings:
+            with_settings(config, assignments)
+    except ValueError as e:
+        parser.error(f"--variant: {e}")
     convs = [
-        {"conv_impl": impl, "conv_dtype": dtype, "reward_obs": reward_obs}
+        {"conv_impl": impl, "conv_dtype": dtype, "reward_obs": reward_obs, "settings": assignments}
+        for assignments in settings
         for impl in args.conv_impls
         for dtype in args.conv_dtypes
-        for reward_obs in args.reward_obs
+        for reward_obs in args.reward_obs or [config.reward_obs]
     ]
     variants = [{**conv, "overlap_physics": overlap} for conv in convs for overlap in args.physics_overlap]
     report = {
@@ -250,10 +271,25 @@ def main() -> None:
 
 
 def with_variant(
-    config: it.IterationConfig, conv_impl: str, conv_dtype: str, reward_obs: str = "pixels", overlap_physics: str = "on"
+    config: it.IterationConfig,
+    conv_impl: str,
+    conv_dtype: str,
+    reward_obs: str = "pixels",
+    overlap_physics: str = "on",
+    settings: tuple[str, ...] = (),
 ) -> it.IterationConfig:
+    """`config` with one cell's choices and its `--variant` settings."""
     learner = dataclasses.replace(config.learner, conv_impl=conv_impl, conv_dtype=conv_dtype)
-    return dataclasses.replace(config, learner=learner, reward_obs=reward_obs, overlap_physics=overlap_physics == "on")
+    config = dataclasses.replace(
+        config, learner=learner, reward_obs=reward_obs, overlap_physics=overlap_physics == "on"
+    )
+    return with_settings(config, settings)
+
+
+def with_settings(config: it.IterationConfig, assignments: tuple[str, ...]) -> it.IterationConfig:
+    """`config` with 'iteration.KEY=VALUE' settings, as experiments.train's --set takes them."""
+    below = [assignment.removeprefix("iteration.") for assignment in assignments]
+    return overrides.with_values(config, overrides.parse_settings(config, below, {}))
 
 
 def _same_conv(row: dict, conv: dict) -> bool:
@@ -261,8 +297,9 @@ def _same_conv(row: dict, conv: dict) -> bool:
 
 
 def conv_name(row: dict) -> str:
-    reward_obs = row.get("reward_obs", "pixels")
-    return f"{row['conv_impl']} {row['conv_dtype']}" + ("" if reward_obs == "pixels" else ", rewards on latents")
+    reward_obs, settings = row.get("reward_obs", "pixels"), row.get("settings", ())
+    name = f"{row['conv_impl']} {row['conv_dtype']}" + ("" if reward_obs == "pixels" else ", rewards on latents")
+    return name + "".join(f", {setting.removeprefix('iteration.learner.')}" for setting in settings)
 
 
 def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict, cycles: list[dict]) -> list[str]:
