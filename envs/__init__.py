@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from envs import beads, free_object, valve
+# `_mjx` first: every later import of MJX finds it imported, without its warp notice.
+from envs import _mjx, beads, free_object, valve  # noqa: F401
 from envs.env import Env, EnvConfig, State
 from envs.task import Task
 

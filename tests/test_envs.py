@@ -2,6 +2,8 @@
 
 import dataclasses
 import itertools
+import subprocess
+import sys
 from importlib import metadata
 
 import jax
@@ -372,3 +374,10 @@ def test_auto_engine_follows_the_recorded_crossover():
     assert choose_engine("auto", crossover - 1, "gpu") == "c"
     assert choose_engine("auto", crossover, "gpu") == "mjx"
     assert choose_engine("mjx", 1, "cpu") == "mjx"
+
+
+def test_importing_the_project_prints_nothing():
+    """No third-party notice a user cannot act on (MJX's, about its optional warp backend)."""
+    imports = "import envs, r3l_jax.iteration, experiments.train"
+    result = subprocess.run([sys.executable, "-c", imports], capture_output=True, text=True, check=True)
+    assert (result.stdout, result.stderr) == ("", "")
