@@ -16,7 +16,8 @@ engine steps the physics on a host thread (`overlap_physics`; the numbers are th
 
 The environment is never reset unless the method is episodic (then before every turn of the
 task policy, so an episode is one turn of H steps and the replay's segments never straddle a
-reset); `handover_finger_reset` moves only the claw back to its reset pose before every turn. Metrics are the means over the cycle's steps, returned once per call.
+reset); `handover_finger_reset` moves only the claw back to its reset pose before every turn.
+Metrics are the means over the cycle's steps, returned once per call.
 
 How the program is cut: the whole cycle is one jitted program (a `lax.scan` of H steps per turn)
 on every backend. With `lax.conv` kernels, XLA:CPU ran convolution gradients inside a rolled loop
