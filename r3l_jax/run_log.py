@@ -11,6 +11,8 @@ is importable; otherwise that is skipped with one info log line.
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import csv
 import io
 import json
@@ -18,6 +20,7 @@ import logging
 import math
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -49,15 +52,12 @@ def _parse_record(line: bytes):
     return record
 
 
-def read_metrics(run_dir) -> list[dict]:
-    """Every record of `run_dir/metrics.jsonl` in order ([] when there is no file).
-
-    An unreadable final line is a write cut short by a crash and is dropped; an unreadable earlier
-    line raises ValueError naming the file and line.
-    """
-    path = Path(run_dir) / JSONL
+def _read_records(path: Path) -> tuple[list[dict], tuple[int, Exception] | None]:
+    """Every record of `path` in order ([] when there is no file), and (number, error) of its final
+    line when that is unreadable: a write cut short by a crash. An unreadable earlier line raises
+    ValueError naming the file and line."""
     if not path.exists():
-        return []
+        return [], None
     lines = path.read_bytes().split(b"\n")
     if lines[-1] == b"":
         lines.pop()
@@ -67,22 +67,85 @@ def read_metrics(run_dir) -> list[dict]:
             records.append(_parse_record(line))
         except (ValueError, UnicodeDecodeError) as e:
             if number == len(lines):
-                logger.warning("%s: dropping line %d, cut short (%s)", path, number, e)
-                break
+                return records, (number, e)
             raise ValueError(f"{path}:{number}: corrupt metrics record ({e}): {line[:200]!r}") from e
+    return records, None
+
+
+def read_metrics(run_dir) -> list[dict]:
+    """Every record of `run_dir/metrics.jsonl` in order ([] when there is no file).
+
+    An unreadable final line is a write cut short by a crash and is dropped; an unreadable earlier
+    line raises ValueError naming the file and line.
+    """
+    path = Path(run_dir) / JSONL
+    records, cut = _read_records(path)
+    if cut is not None:
+        logger.warning("%s: dropping line %d, cut short (%s)", path, *cut)
     return records
+
+
+def _listed(steps: list[int]) -> str:
+    """'step 10' or 'steps 0, 10, 20': the first five of a longer list, with its length."""
+    if len(steps) == 1:
+        return f"step {steps[0]}"
+    more = f", ... ({len(steps)} in all)" if len(steps) > 5 else ""
+    return "steps " + ", ".join(map(str, steps[:5])) + more
+
+
+def log_problem(run_dir, steps: Sequence[int]) -> str | None:
+    """What keeps `run_dir/metrics.jsonl` from being the log of a run that recorded `steps` (ascending)
+    and may have gone on after the last of them, or None: its records up to that step must be those
+    steps, each once, in order. A final line cut short is a crash's and harmless unless a record is
+    missing, which it may have held."""
+    path = Path(run_dir) / JSONL
+    try:
+        records, cut = _read_records(path)
+    except ValueError as error:
+        return str(error)
+    logged = [r["step"] for r in records if r["step"] <= steps[-1]]
+    if logged == list(steps):
+        return None
+    counts = collections.Counter(logged)
+    missing = sorted(set(steps) - set(counts))
+    repeated = sorted(step for step, count in counts.items() if count > 1)
+    foreign = sorted(set(counts) - set(steps))
+    problems = [f"no record of {_listed(missing)}"] if missing else []
+    problems += [f"more than one record of {_listed(repeated)}"] if repeated else []
+    problems += [f"records of {_listed(foreign)}, at which no cycle ends"] if foreign else []
+    problems = problems or ["records out of order"]
+    if cut is not None:
+        problems.append(f"line {cut[0]} is cut short")
+    return f"{path}: " + "; ".join(problems)
 
 
 def _columns(records: list[dict]) -> list[str]:
     return ["step"] + sorted({k for r in records for k in r} - {"step"})
 
 
-def _replace_file(path: Path, text: str) -> None:
-    """Write `text` to `path` through a temporary file and a rename, so a crash keeps the old or the new."""
+@contextlib.contextmanager
+def named_in_errors(path):
+    """Re-raise an OSError that names no file (those of a write, a flush or a close: a full disk) as
+    one naming `path`, so that the message says which file failed."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is not None:
+            raise
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from error
+
+
+def replace_file(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temporary file and a rename, so a crash or a failed write
+    keeps the old file or the new; an OSError names `path`."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from error
 
 
 def _jsonl_text(records: list[dict]) -> str:
@@ -98,7 +161,7 @@ def _write_csv(path: Path, columns: list[str], records: list[dict]) -> None:
     writer = csv.DictWriter(text, columns)
     writer.writeheader()
     writer.writerows(_csv_row(columns, r) for r in records)
-    _replace_file(path, text.getvalue())
+    replace_file(path, text.getvalue())
 
 
 def _to_float(name: str, value) -> float:
@@ -126,8 +189,9 @@ class MetricsWriter:
 
     A new run (`resume=False`) refuses a run directory that already holds metrics. `resume=True`
     continues one: when `truncate_after` is a step S (the checkpoint resumed from), records with
-    step > S, written after that checkpoint before the crash, are dropped from JSONL and CSV; with
-    None every complete record is kept. A line cut short by the crash is dropped either way.
+    step > S, written after that checkpoint before the crash, are dropped from JSONL and CSV (all of
+    them for S = -1: a run that starts again from step 0); with None every complete record is kept.
+    A line cut short by the crash is dropped either way. A failed write raises OSError naming the file.
     """
 
     def __init__(self, run_dir, resume: bool = False, truncate_after: int | None = None, tensorboard: bool = True):
@@ -145,7 +209,7 @@ class MetricsWriter:
             raise FileExistsError(f"{self._jsonl_path} exists: pass resume=True, or use a new run directory")
         else:
             records = []
-        _replace_file(self._jsonl_path, _jsonl_text(records))
+        replace_file(self._jsonl_path, _jsonl_text(records))
         self._columns = _columns(records)
         _write_csv(self._csv_path, self._columns, records)
         self._jsonl = open(self._jsonl_path, "a")
@@ -160,16 +224,18 @@ class MetricsWriter:
         values = {name: _to_float(name, v) for name, v in jax.device_get(dict(metrics)).items()}
         record = {"step": int(step)} | {k: (v if math.isfinite(v) else None) for k, v in sorted(values.items())}
         # One write call a line, flushed, so a crash can cut at most the last line short.
-        self._jsonl.write(json.dumps(record, allow_nan=False) + "\n")
-        self._jsonl.flush()
-        if set(record) - set(self._columns):
-            self._columns = _columns([{c: None for c in self._columns}, record])
-            self._csv.close()
-            _write_csv(self._csv_path, self._columns, read_metrics(self.run_dir))
-            self._csv = open(self._csv_path, "a", newline="")
-        else:
-            csv.DictWriter(self._csv, self._columns).writerow(_csv_row(self._columns, record))
-            self._csv.flush()
+        with named_in_errors(self._jsonl_path):
+            self._jsonl.write(json.dumps(record, allow_nan=False) + "\n")
+            self._jsonl.flush()
+        with named_in_errors(self._csv_path):
+            if set(record) - set(self._columns):
+                self._columns = _columns([{c: None for c in self._columns}, record])
+                self._csv.close()
+                _write_csv(self._csv_path, self._columns, read_metrics(self.run_dir))
+                self._csv = open(self._csv_path, "a", newline="")
+            else:
+                csv.DictWriter(self._csv, self._columns).writerow(_csv_row(self._columns, record))
+                self._csv.flush()
         if self._tensorboard is not None:
             # Non-finite values are left out: tensorboardX prints a warning line for every one.
             for name, value in values.items():
@@ -177,17 +243,28 @@ class MetricsWriter:
                     self._tensorboard.add_scalar(name, value, global_step=int(step))
 
     def close(self) -> None:
-        self._jsonl.close()
-        self._csv.close()
-        if self._tensorboard is not None:
-            self._tensorboard.close()
-            self._tensorboard = None
+        # Every file is closed even when one fails (on a full disk each flush does).
+        with contextlib.ExitStack() as closing:
+            closing.callback(_close, self._jsonl, self._jsonl_path)
+            closing.callback(_close, self._csv, self._csv_path)
+            if self._tensorboard is not None:
+                closing.callback(self._tensorboard.close)
+                self._tensorboard = None
 
     def __enter__(self) -> MetricsWriter:
         return self
 
-    def __exit__(self, *exc_info) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc_info) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # the error that ended the run is the one to report, not the closing flush it fails again
+            with contextlib.suppress(OSError):
+                self.close()
+
+
+def _close(file, path: Path) -> None:
+    with named_in_errors(path):
+        file.close()
 
 
 class Progress:
