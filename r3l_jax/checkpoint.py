@@ -50,6 +50,11 @@ class CheckpointMismatch(ValueError):
     """The checkpoint was written by a run with another config."""
 
 
+class CheckpointWriteError(OSError):
+    """A checkpoint that could not be written (a full disk, say): its filename is the checkpoint's
+    directory, its strerror the reason. Nothing of it is left, and the checkpoints before it are kept."""
+
+
 def config_to_dict(config: Any) -> Any:
     """Nested (frozen) dataclasses, tuples, lists, dicts and enums as plain JSON-able values.
 
@@ -167,10 +172,11 @@ def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
     }
 
     partial = root / f"{PARTIAL_PREFIX}{step}-{_shared_token()}"
-    if writer:
-        partial.mkdir()
-    sharding.barrier(f"checkpoint {step}: partial directory made")
+    final = root / str(step)
     try:
+        if writer:
+            partial.mkdir()
+        sharding.barrier(f"checkpoint {step}: partial directory made")
         if arrays:  # orbax refuses an empty tree; a state without leaves is all in the manifest
             with ocp.StandardCheckpointer() as checkpointer:
                 checkpointer.save(partial / STATE, arrays)
@@ -178,12 +184,13 @@ def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
         if writer:
             _write_json(partial / CONFIG_FILE, config_json)
             _write_json(partial / MANIFEST_FILE, manifest)
-    except BaseException:
+    except BaseException as error:
         if writer:
             shutil.rmtree(partial, ignore_errors=True)
+        if isinstance(error, Exception):  # orbax and tensorstore raise many types for a failed write
+            raise CheckpointWriteError(getattr(error, "errno", None), _reason(error), str(final)) from error
         raise
 
-    final = root / str(step)
     if writer:
         _commit(root, partial, final, step, keep, run_dir)
     sharding.barrier(f"checkpoint {step}: committed")
@@ -209,6 +216,15 @@ def _commit(root: Path, partial: Path, final: Path, step: int, keep: int, run_di
     others = [s for s in complete_steps(run_dir) if s != step]
     for old in others[: max(0, len(others) - (keep - 1))]:
         shutil.rmtree(root / str(old), ignore_errors=True)
+
+
+def _reason(error: Exception) -> str:
+    """An error in one line: an OSError's strerror, else its type and first line (tensorstore's
+    messages carry its whole JSON spec; the first 300 characters name the fault)."""
+    if isinstance(error, OSError) and error.strerror:
+        return error.strerror
+    first_line = str(error).splitlines()[0][:300] if str(error) else ""
+    return f"{type(error).__name__}: {first_line}"
 
 
 def _leaf_name(i: int) -> str:
@@ -362,9 +378,7 @@ def restore(
             with ocp.StandardCheckpointer() as checkpointer:
                 arrays = checkpointer.restore(step_dir / STATE, targets)
         except Exception as e:  # orbax and tensorstore raise many types for missing or damaged files
-            # Tensorstore's messages carry its whole JSON spec; the first 300 characters name the fault.
-            reason = str(e).splitlines()[0][:300] if str(e) else ""
-            raise CheckpointError(f"checkpoint {step_dir}: cannot read {STATE}/: {type(e).__name__}: {reason}") from e
+            raise CheckpointError(f"checkpoint {step_dir}: cannot read {STATE}/: {_reason(e)}") from e
         bad = [n for n, t in targets.items() if not _fits(arrays.get(n), t)]
         if bad:
             raise CheckpointError(f"checkpoint {step_dir}: {STATE}/ holds wrong arrays for {bad[:5]}")
