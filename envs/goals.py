@@ -14,6 +14,9 @@
 from __future__ import annotations
 
 import operator
+import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import jax
@@ -212,8 +215,17 @@ def make_random_state_images(
 
 
 def save_examples(path: str | Path, examples: dict[str, np.ndarray]) -> Path:
+    """`examples` as `path` (.npz), written to a temporary file and renamed: a crash or a failed
+    write leaves the old file or the new, never a part of one."""
     path = Path(path)
-    np.savez_compressed(path, **examples)
+    tmp = path.with_name(f".{path.name}.partial")
+    try:
+        with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
+            np.savez_compressed(f, **examples)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -228,7 +240,7 @@ def load_examples(path: str | Path, task: str, image_size: int = 32) -> dict[str
     try:
         with np.load(path) as stored:
             examples = {name: stored[name] for name in stored.files}
-    except (OSError, ValueError) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:  # a damaged or cut file
         raise GoalImageError(f"{path}: not a readable .npz of examples ({error})") from None
     problems = [f"missing {name}" for name in expected if name not in examples]
     for name, (shape, dtype) in expected.items():
