@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -32,7 +34,7 @@ import envs
 from experiments import figures, train
 from experiments.profiles import PROFILES
 from r3l_jax import methods, sharding
-from r3l_jax.run_log import show_messages
+from r3l_jax.run_log import named_in_errors, replace_file, show_messages
 
 SWEEP_FILE = "sweep.json"
 FIGURES = ("4", "5", "7", "all")
@@ -109,12 +111,12 @@ def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
             raise train.RunError(f"{out} holds another sweep (differs in {', '.join(changed)}); choose another --out")
         if not resume:
             raise train.RunError(f"{out} already holds this sweep; pass --resume to continue it")
-    elif out.exists() and any(out.iterdir()):
+    elif train.holds_files(out):
         raise train.RunError(f"{out} is not empty and holds no {SWEEP_FILE}: not a sweep directory")
     sharding.barrier("sweep directory checked")  # so every process has looked before process 0 writes
     if new and sharding.is_writer():
         out.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(record, indent=2))
+        replace_file(path, json.dumps(record, indent=2))
 
 
 def finished_summary(run_dir: Path, env_steps: int) -> dict | None:
@@ -142,8 +144,10 @@ def run_arguments(args: argparse.Namespace, profile: str, run: PlannedRun, run_d
     return argv + [word for setting in args.set for word in ("--set", setting)]
 
 
-def run_sweep(args: argparse.Namespace) -> list[dict]:
+def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
+    """Every run of the sweep, then its figures; `stop` as `train.train` takes it."""
     out = Path(args.out)
+    train.check_directory(out)
     profile = train.resolve_profile(args.profile)
     pairs = planned_runs(args.tasks, args.methods, args.figures)
     runs = runs_per_reset_state(pairs)
@@ -156,24 +160,30 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
     record = {"seeds": args.seeds, "profile": profile, "runs": [list(r) for r in pairs], "seed": args.seed}
     if args.set:  # absent otherwise, so that sweeps made before --set existed still resume
         record["set"] = args.set
-    check_reset_state_layout(out, runs)
-    check_sweep_dir(out, record, args.resume)
-    summaries, start = [], time.perf_counter()
-    for index, (run, config) in enumerate(zip(runs, configs)):
-        run_dir = run_directory(out, run)
-        finished = finished_summary(run_dir, config.env_steps)
-        if finished is not None:
-            print(f"[{index + 1}/{len(runs)}] {run_name(run)}: done already", flush=True)
-            summaries.append(finished)
-            continue
-        print(f"[{index + 1}/{len(runs)}] {run_name(run)} ({profile}, {args.seeds} seeds)", flush=True)
-        resume = run_dir.exists() and any(run_dir.iterdir())
-        summaries.append(train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos))
-        elapsed = time.perf_counter() - start
-        print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
-    if sharding.is_writer():
-        written = figures.write_figures(out)
-        print(f"figures: {', '.join(str(p) for p in written)}")
+    with train.held(out):
+        check_reset_state_layout(out, runs)
+        check_sweep_dir(out, record, args.resume)
+        summaries, start = [], time.perf_counter()
+        for index, (run, config) in enumerate(zip(runs, configs)):
+            run_dir = run_directory(out, run)
+            finished = finished_summary(run_dir, config.env_steps)
+            if finished is not None:
+                print(f"[{index + 1}/{len(runs)}] {run_name(run)}: done already", flush=True)
+                summaries.append(finished)
+                continue
+            if signum := train.stop_asked(stop):
+                raise train.Interrupted(signum, f"stopped before {run_name(run)}")
+            print(f"[{index + 1}/{len(runs)}] {run_name(run)} ({profile}, {args.seeds} seeds)", flush=True)
+            resume = train.holds_files(run_dir)
+            summaries.append(
+                train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos, stop)
+            )
+            elapsed = time.perf_counter() - start
+            print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
+        if sharding.is_writer():
+            with named_in_errors(out / figures.DEFAULT_OUT):
+                written = figures.write_figures(out)
+            print(f"figures: {', '.join(str(p) for p in written)}")
     return summaries
 
 
@@ -204,15 +214,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def resume_command(argv: list[str]) -> str:
+    """The command that goes on with the sweep of `argv`."""
+    return shlex.join(["python", "-m", "experiments.sweep", *argv, *([] if "--resume" in argv else ["--resume"])])
+
+
 def main(argv=None) -> int:
     show_messages()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     sharding.initialize_distributed()
     print(f"devices: {jax.devices()}", flush=True)
     try:
-        run_sweep(args)
-    except (train.RunError, ValueError) as error:
+        with train.stop_signals() as stop:
+            run_sweep(args, stop)
+    except train.Interrupted as interrupt:
+        print(f"{interrupt}; resume the sweep with: {resume_command(argv)}", file=sys.stderr)
+        return 128 + interrupt.signum
+    except (train.RunError, figures.FiguresError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:
+        print(f"error: {train.failed_file(error)}", file=sys.stderr)
         return 1
     return 0
 

@@ -7,7 +7,9 @@
 
 The run directory holds `config.json` (the resolved config), the cached goal examples and VAE
 images, `metrics.jsonl` / `metrics.csv` (TensorBoard events too with the `tensorboard` extra),
-`checkpoints/<env step>/` and, when the run is complete, `summary.json`.
+`checkpoints/<env step>/` and, when the run is complete, `summary.json`. While a process trains in
+it, `.lock` holds that process's pid, and another is refused. Ctrl-C or SIGTERM stops a run after
+its cycle in flight, with a checkpoint of it, and prints the command that resumes it.
 
 The seeds are spread over every visible device (`r3l_jax.sharding`), and over the hosts of a
 multi-process run (`JAX_COORDINATOR_ADDRESS` set): all processes train, process 0 writes the files.
@@ -17,11 +19,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import functools
 import json
 import logging
+import os
+import shlex
+import signal
 import sys
+import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -44,51 +52,224 @@ from experiments.profiles import (
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS
-from r3l_jax.run_log import MetricsWriter, Progress, show_messages
+from r3l_jax.run_log import MetricsWriter, Progress, log_problem, named_in_errors, replace_file, show_messages
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
+LOCK_FILE = ".lock"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+logger = logging.getLogger("r3l_jax")
 
 
 class RunError(RuntimeError):
     """A run that cannot go on; the message says why. Nothing already written is touched."""
 
 
+class Interrupted(Exception):
+    """A run stopped by SIGINT or SIGTERM where it could stop whole; `where` says at which step."""
+
+    def __init__(self, signum: int, where: str):
+        super().__init__(f"{signal.Signals(signum).name}: {where}")
+        self.signum = signum
+
+
+def directory_problem(path: Path) -> str | None:
+    """Why this process cannot write in the directory `path` (made with its parents where missing), or None."""
+    if path.exists():
+        if not path.is_dir():
+            return f"{path} is a file, not a directory"
+        return None if os.access(path, os.W_OK | os.X_OK) else f"{path} is not writable"
+    ancestor = next(p for p in path.absolute().parents if p.exists())
+    if not ancestor.is_dir():
+        return f"cannot make {path}: {ancestor} is a file"
+    return None if os.access(ancestor, os.W_OK | os.X_OK) else f"cannot make {path}: {ancestor} is not writable"
+
+
+def check_directory(path: Path) -> None:
+    """RunError, before anything is written, if this process cannot write in the directory `path`."""
+    problem = directory_problem(path)
+    if problem:
+        raise RunError(problem)
+
+
+def holds_files(directory: Path) -> bool:
+    """Whether `directory` exists and holds anything but the lock of the process in it."""
+    return directory.exists() and any(p.name != LOCK_FILE for p in directory.iterdir())
+
+
+def _locked(path: Path) -> int:
+    """An open descriptor of `path` holding its exclusive flock; RunError naming the holder's pid when
+    a live process has it (the kernel drops a flock when its holder dies, so a lock file that a killed
+    process left holds nothing). A holder removes the file before it lets go: a process that opened
+    the file just before that locks a file no one else sees, so it opens the new one."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunError(
+                f"{path.parent} is in use by process {holder}: one process per run directory; "
+                "wait for it to end, or stop it"
+            ) from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.path.samestat(os.fstat(fd), os.stat(path)):
+                return fd
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def held(directory: Path):
+    """`directory` (made if missing) held by this process until the block ends, through `directory/.lock`,
+    which names the process's pid; RunError if another live process holds it. Only process 0 of a
+    multi-process run, the one writing, takes it."""
+    if not sharding.is_writer():
+        yield
+        return
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / LOCK_FILE
+    fd = _locked(path)
+    try:
+        os.ftruncate(fd, 0)  # a killed holder's pid may be longer
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)  # while still locked: see `_locked`
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def stop_signals():
+    """The SIGINT and SIGTERM this process gets inside the block, as a list of signal numbers that
+    `train` reads: the first asks the run to stop after its cycle in flight, a second ends the
+    process at once (the checkpoints already written stay whole: each is committed by a rename).
+
+    Python runs a handler only between bytecodes, so not while XLA computes a cycle, but it writes
+    the signal's number at once to the wakeup fd (`signal.set_wakeup_fd`): a thread reading that
+    answers even then. Outside the main thread, where signals cannot be handled, the list stays empty.
+    """
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+
+    def answer():
+        while number := os.read(read_end, 1):
+            signum = number[0]
+            if signum not in STOP_SIGNALS:
+                continue
+            name = signal.Signals(signum).name
+            if received:
+                os.write(2, f"{name} again: exiting at once\n".encode())
+                os._exit(128 + signum)
+            received.append(signum)
+            os.write(2, f"{name}: stopping after the cycle in flight, with a checkpoint (again: at once)\n".encode())
+
+    previous = {signum: signal.signal(signum, lambda *_: None) for signum in STOP_SIGNALS}
+    previous_fd = signal.set_wakeup_fd(write_end)
+    watcher = threading.Thread(target=answer, name="stop signals", daemon=True)
+    watcher.start()
+    try:
+        yield received
+    finally:
+        signal.set_wakeup_fd(previous_fd)
+        for signum, handler in previous.items():
+            signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+        os.close(write_end)  # ends the watcher's read
+        watcher.join()
+        os.close(read_end)
+
+
+def stop_asked(received: Sequence[int]) -> int | None:
+    """The signal that stops the run now, or None: process 0's on every process, so that all of
+    them save the same checkpoint."""
+    return int(sharding.from_process_0(np.int32(received[0] if received else 0))) or None
+
+
+def failed_file(error: OSError) -> str:
+    """An OSError in one line: the file and what went wrong with it."""
+    return f"{error.filename}: {error.strerror}" if error.filename and error.strerror else str(error)
+
+
 def run_dict(config: RunConfig, seeds: int) -> dict:
     return {"seeds": seeds, **checkpoint.config_to_dict(config)}
 
 
-def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool) -> None:
+def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> None:
     stored_path = run_dir / CONFIG_FILE
-    holds_a_run = run_dir.exists() and any(run_dir.iterdir())
-    if holds_a_run:
+    if holds_files(run_dir):
         if not resume:
             raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
         if not stored_path.exists():
             raise RunError(f"{run_dir} is not empty and has no {CONFIG_FILE}: not a run directory")
-        stored = json.loads(stored_path.read_text())
+        try:
+            stored = json.loads(stored_path.read_text())
+        except json.JSONDecodeError as error:
+            raise RunError(f"{stored_path} is unreadable: {error}") from error
         differences = checkpoint.config_differences(stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
-        done = checkpoint.latest_step(run_dir) or 0
-        if done > wanted["env_steps"]:
+        done = checkpoint.latest_step(run_dir)
+        if done is not None and done > wanted["env_steps"]:
             raise RunError(f"{run_dir} has run {done} env steps already, more than --env-steps {wanted['env_steps']}")
+        # Every cycle logs one record, after the one at step 0: a checkpoint's log holds each up to it.
+        damage = None if done is None else log_problem(run_dir, range(0, done + 1, per_cycle))
+        if damage:
+            raise RunError(f"{damage} (checkpoint {done} needs a record of every cycle up to it); nothing was changed")
     sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
     if sharding.is_writer():
         run_dir.mkdir(parents=True, exist_ok=True)
-        stored_path.write_text(json.dumps(wanted, indent=2))  # a resumed run's schedule replaces the old one
+        replace_file(stored_path, json.dumps(wanted, indent=2))  # a resumed run's schedule replaces the old one
 
 
-def cached(path: Path, make) -> dict[str, np.ndarray]:
-    """The arrays in `path`, made and saved first (by process 0) if the file does not exist yet."""
-    if sharding.is_writer() and not path.exists():
-        goal_data.save_examples(path, make())
+def cache_problem(path: Path, task: str, image_size: int, count: int) -> str | None:
+    """What makes a cached batch of observations unusable (the file and why), or None."""
+    try:
+        examples = goal_data.load_examples(path, task, image_size)
+    except goal_data.GoalImageError as error:
+        return str(error)
+    rows = len(examples["pixels"])
+    return None if rows == count else f"{path}: {rows} examples, where the config makes {count}"
+
+
+def cached(path: Path, make, config: RunConfig, count: int, trained_on: bool) -> dict[str, np.ndarray]:
+    """The `count` observations in `path`, made and saved first (by process 0) if the file does not
+    exist yet. A damaged file is made again, with a warning, from the config's seed, which makes the
+    same arrays, unless the run's checkpoint has `trained_on` them: then RunError names it, untouched."""
+    c = config.iteration
+    if sharding.is_writer():
+        problem = cache_problem(path, c.task, c.image_size, count) if path.exists() else None
+        if problem and trained_on:
+            raise RunError(
+                f"{problem}; the run's checkpoint learned from it, so it was left as it is: "
+                "put the file back, or start the run again in another --out"
+            )
+        if problem:
+            logger.warning("%s; made again from the config's seed", problem)
+        if problem or not path.exists():
+            with named_in_errors(path):
+                goal_data.save_examples(path, make())
     sharding.barrier(f"{path.name} written")
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
+    return goal_data.load_examples(path, c.task, c.image_size)
 
 
-def goal_examples(run_dir: Path, config: RunConfig, goal_images: str | None) -> it.GoalExamples:
+def goal_photos(config: RunConfig, goal_images: str | None) -> np.ndarray | None:
+    """The user's goal photos at the run's image size (None without --goal-images), read before
+    anything is written."""
+    if goal_images is None:
+        return None
+    c = config.iteration
+    if c.method_spec.observation == "state":
+        raise RunError(f"{c.method} classifies states; --goal-images gives photos, which it cannot read")
+    return goal_data.load_goal_images(goal_images, c.image_size)
+
+
+def goal_examples(run_dir: Path, config: RunConfig, photos: np.ndarray | None, resumed: bool) -> it.GoalExamples:
     """Success examples for each classifier the method trains, cached in the run directory."""
     c = config.iteration
     method = c.method_spec
@@ -102,13 +283,14 @@ def goal_examples(run_dir: Path, config: RunConfig, goal_images: str | None) -> 
     def examples(role, name, goal):
         if role is None or role.extrinsic != "vice":
             return None
-        if goal_images is not None and role.goal == "task":
-            if method.observation == "state":
-                raise RunError(f"{c.method} classifies states; --goal-images gives photos, which it cannot read")
-            return {"pixels": jnp.asarray(goal_data.load_goal_images(goal_images, c.image_size))}
+        if photos is not None and role.goal == "task":
+            return {"pixels": jnp.asarray(photos)}
         made = cached(
             run_dir / f"{name}.npz",
             lambda: goal_data.make_goal_examples(c.task, key, config.goal_examples, goal=goal, **overrides),
+            config,
+            config.goal_examples,
+            trained_on=resumed,
         )
         return it.goal_observations(method, made)
 
@@ -118,10 +300,10 @@ def goal_examples(run_dir: Path, config: RunConfig, goal_images: str | None) -> 
     )
 
 
-def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) -> vae.VAEState:
-    """The frozen VAE every seed shares: trained on random-state images cached in the run directory."""
+def random_state_images(run_dir: Path, config: RunConfig) -> dict[str, np.ndarray]:
+    """The observations of random states the VAE pretrains on, cached in the run directory."""
     c = config.iteration
-    images = cached(
+    return cached(
         run_dir / "vae_images.npz",
         lambda: goal_data.make_random_state_images(
             c.task,
@@ -130,7 +312,15 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
             image_size=c.image_size,
             contacts=c.contacts,
         ),
+        config,
+        config.vae_images,
+        trained_on=False,  # read only by a run that starts at step 0: a checkpoint holds its VAE
     )
+
+
+def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) -> vae.VAEState:
+    """The frozen VAE every seed shares: trained on random-state images cached in the run directory."""
+    images = random_state_images(run_dir, config)
     key_init, key_train = jax.random.split(jax.random.key(config.seed + 3_000_017))
     state = vae.init(iteration.networks.vae, key_init)
     state, history = vae.pretrain(
@@ -139,7 +329,7 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
     loss = history["vae/loss"]
     if not np.all(np.isfinite(loss)):
         raise RunError(f"VAE pretraining diverged (non-finite loss at step {int(np.argmin(np.isfinite(loss)))})")
-    logging.getLogger("r3l_jax").info("VAE pretrained: loss %.1f -> %.1f", loss[0], loss[-1])
+    logger.info("VAE pretrained: loss %.1f -> %.1f", loss[0], loss[-1])
     return sharding.from_process_0(state)
 
 
@@ -175,10 +365,14 @@ class _NoMetrics:
         pass
 
 
-def metrics_writer(run_dir: Path, resume: bool, start: int):
+def metrics_writer(run_dir: Path, resume: bool, restored: int | None):
+    """The run's metrics writer; resumed, its log cut back to the checkpoint `restored`, or emptied
+    when there is none: then the run starts again from step 0 and logs every record again."""
     if not sharding.is_writer():
         return contextlib.nullcontext(_NoMetrics())
-    return MetricsWriter(run_dir, resume=resume, truncate_after=start if resume else None)
+    if not resume:
+        return MetricsWriter(run_dir)
+    return MetricsWriter(run_dir, resume=True, truncate_after=-1 if restored is None else restored)
 
 
 def seed_means(metrics: dict) -> dict:
@@ -238,21 +432,51 @@ def train(
     goal_images: str | None,
     progress: bool = True,
     videos: int = 3,
+    stop: Sequence[int] = (),
 ) -> dict:
+    """Train the run in `run_dir` (on from its last checkpoint with `resume`); its summary.
+
+    `stop` holds the signals received so far (`stop_signals`): once it holds one, the run saves its
+    last finished cycle and raises Interrupted. A failed write raises RunError naming the file, the
+    checkpoints before it whole. Another process training in `run_dir` is refused (`held`).
+    """
+    check_directory(run_dir)
+    photos = goal_photos(config, goal_images)
+    with held(run_dir):
+        try:
+            return train_in_held_dir(config, seeds, run_dir, resume, photos, progress, videos, stop)
+        except OSError as error:
+            last = checkpoint.latest_step(run_dir)
+            kept = "there is no checkpoint yet" if last is None else f"checkpoint {last} is whole"
+            raise RunError(f"{failed_file(error)}; {kept}, and --resume goes on once that is fixed") from error
+
+
+def train_in_held_dir(
+    config: RunConfig,
+    seeds: int,
+    run_dir: Path,
+    resume: bool,
+    photos: np.ndarray | None,
+    progress: bool,
+    videos: int,
+    stop: Sequence[int],
+) -> dict:
+    """`train`, in a run directory this process holds, with the user's goal photos read."""
     wanted = run_dict(config, seeds)
-    prepare_run_dir(run_dir, wanted, resume)
     mesh = sharding.seed_mesh(seeds)
     iteration = it.make_iteration(config.iteration, seeds, mesh=mesh)
-    goals = sharding.replicate(goal_examples(run_dir, config, goal_images), mesh)
+    per_cycle = iteration.env_steps_per_cycle
+    prepare_run_dir(run_dir, wanted, resume, per_cycle)
+    restored = checkpoint.latest_step(run_dir) if resume else None
+    goals = sharding.replicate(goal_examples(run_dir, config, photos, resumed=restored is not None), mesh)
     evaluate = it.make_evaluate(iteration, seeds)
-    if resume and checkpoint.latest_step(run_dir) is not None:
-        states, start = restored_states(run_dir, iteration, config, seeds)
+    if restored is not None:
+        states, start = restored_states(run_dir, iteration, config, seeds, restored)
     else:
         uses_vae = config.iteration.method_spec.encoder == "vae"
         vae_state = pretrained_vae(run_dir, config, iteration) if uses_vae else None
         states, start = iteration.init(seed_keys(config, seeds, mesh), stacked(vae_state, seeds, mesh)), 0
 
-    per_cycle = iteration.env_steps_per_cycle
     eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
     eval_key = evaluation_key(config)
     cycles_done = start // per_cycle
@@ -263,12 +487,15 @@ def train(
         return sharding.to_host(evaluate(states, jax.random.fold_in(eval_key, env_steps)))
 
     with (
-        metrics_writer(run_dir, resume, start) as writer,
+        metrics_writer(run_dir, resume, restored) as writer,
         Progress(total_cycles * per_cycle, initial=start, disable=not progress or not sharding.is_writer()) as bar,
     ):
         if start == 0:
             last_eval = evaluation(0)
             writer.write(0, seed_means(last_eval))
+        if signum := stop_asked(stop):  # came while the run was being built
+            where = "before its first cycle" if restored is None else f"at its checkpoint {restored}"
+            raise Interrupted(signum, f"{run_dir} stopped {where}")
         wall = time.perf_counter()
         for cycle in range(cycles_done, total_cycles):
             states, metrics = iteration.cycle(states, goals)
@@ -280,15 +507,19 @@ def train(
                     f"non-finite values in {broken} during the cycle ending at env step {env_steps}; "
                     f"the last good checkpoint ({checkpoint.latest_step(run_dir)}) is kept"
                 )
-            if env_steps % eval_every == 0 or cycle + 1 == total_cycles:
+            last_cycle = cycle + 1 == total_cycles
+            if env_steps % eval_every == 0 or last_cycle:
                 last_eval = evaluation(env_steps)
                 metrics.update(last_eval)
             elapsed = time.perf_counter() - wall
             record = seed_means(metrics) | {"time/env_steps_per_s": (env_steps - start) * seeds / elapsed}
             writer.write(env_steps, record)
-            if (cycle + 1) % config.checkpoint_every == 0 or cycle + 1 == total_cycles:
+            signum = stop_asked(stop)
+            if (cycle + 1) % config.checkpoint_every == 0 or last_cycle or signum:
                 checkpoint.save(run_dir, env_steps, states, wanted)
             bar.update(per_cycle, eval=f"{np.mean(last_eval['eval/measure']):.3f}" if last_eval else "-")
+            if signum and not last_cycle:
+                raise Interrupted(signum, f"{run_dir} stopped at env step {env_steps}, its checkpoint written")
 
     if last_eval is None:  # resumed at its last step: nothing left to train
         last_eval = evaluation(start)
@@ -302,8 +533,9 @@ def train(
         "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
     }
     if sharding.is_writer():
-        write_videos(run_dir / "videos", iteration, states, videos, eval_key)
-        (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+        with named_in_errors(run_dir / "videos"):
+            write_videos(run_dir / "videos", iteration, states, videos, eval_key)
+        replace_file(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
     return summary
 
 
@@ -441,8 +673,15 @@ def run_from_args(args: argparse.Namespace) -> tuple[RunConfig, int]:
     config.json; the flags and --set given apply on top (and a resume refuses what it cannot change)."""
     if args.task is not None:
         return config_from_args(args), 1 if args.seeds is None else args.seeds
+    check_directory(Path(args.out))
     config, seeds = stored_run(Path(args.out))
     return overrides.with_values(config, _settings(config, args)), seeds if args.seeds is None else args.seeds
+
+
+def resume_command(args: argparse.Namespace) -> str:
+    """The command that goes on with the run of `args`: its config.json holds the rest."""
+    goal_images = [] if args.goal_images is None else ["--goal-images", args.goal_images]
+    return shlex.join(["python", "-m", "experiments.train", "--out", args.out, "--resume", *goal_images])
 
 
 def main(argv=None) -> int:
@@ -451,9 +690,18 @@ def main(argv=None) -> int:
     sharding.initialize_distributed()
     try:
         config, seeds = run_from_args(args)
-        summary = train(config, seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress, args.videos)
+        with stop_signals() as stop:
+            summary = train(
+                config, seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress, args.videos, stop
+            )
+    except Interrupted as interrupt:
+        print(f"{interrupt}; resume with: {resume_command(args)}", file=sys.stderr)
+        return 128 + interrupt.signum
     except (RunError, ValueError, goal_data.GoalImageError) as error:
         print(f"error: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:
+        print(f"error: {failed_file(error)}", file=sys.stderr)
         return 1
     print(json.dumps({k: summary[k] for k in ("task", "method", "seeds", "env_steps")}))
     print(
