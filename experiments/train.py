@@ -168,7 +168,8 @@ def stop_signals():
                 os.write(2, f"{name} again: exiting at once\n".encode())
                 os._exit(128 + signum)
             received.append(signum)
-            os.write(2, f"{name}: stopping after the cycle in flight, with a checkpoint (again: at once)\n".encode())
+            notice = f"{name}: stopping after the cycle in flight, with a checkpoint; a second signal exits at once\n"
+            os.write(2, notice.encode())
 
     previous = {signum: signal.signal(signum, lambda *_: None) for signum in STOP_SIGNALS}
     previous_fd = signal.set_wakeup_fd(write_end)
