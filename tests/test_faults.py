@@ -26,6 +26,8 @@ FULL = os.strerror(errno.ENOSPC)
 # Every run here: a cheap method to build (states observed) with a cached file of goal examples.
 ARGS = ["--task", "valve", "--method", "sac_state_vice_reset_free", "--seeds", "1", "--profile", "smoke"]
 ARGS += ["--no-progress", "--videos", "0"]
+# The runs that take a signal: the cheapest to build, with no goal examples to make.
+SIGNALLED_ARGS = [*ARGS[:3], "sac_state_true_reset_free", *ARGS[4:]]
 CYCLE = 5  # env steps per cycle: the smoke profile's turn, of one policy
 SWEEP_ARGS = ["--seeds", "1", "--tasks", "valve", "--methods", "sac_state_true_resets", "--profile", "smoke"]
 
@@ -44,8 +46,8 @@ def run(trained, tmp_path) -> Path:
     return tmp_path / "run"
 
 
-def resume(run_dir: Path, env_steps: int = 20) -> int:
-    return train.main([*ARGS, "--out", str(run_dir), "--env-steps", str(env_steps), "--resume"])
+def resume(run_dir: Path, env_steps: int = 20, args: list[str] = ARGS) -> int:
+    return train.main([*args, "--out", str(run_dir), "--env-steps", str(env_steps), "--resume"])
 
 
 def files(directory: Path) -> dict[str, bytes]:
@@ -70,7 +72,7 @@ def only_error(capsys) -> str:
 
 def start_run(out: Path, stderr: Path) -> subprocess.Popen:
     """A 400-step run in a subprocess, returned once it has written its first checkpoint."""
-    command = [sys.executable, "-m", "experiments.train", *ARGS, "--out", str(out), "--env-steps", "400"]
+    command = [sys.executable, "-m", "experiments.train", *SIGNALLED_ARGS, "--out", str(out), "--env-steps", "400"]
     with open(stderr, "w") as stderr_file:
         process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr_file)
     wait_for_checkpoint(process, out, stderr)
@@ -115,7 +117,7 @@ def test_a_second_signal_exits_at_once_and_the_last_checkpoint_stays_whole(tmp_p
     assert "resume with" not in text
     stopped = checkpoint.latest_step(out)
     assert (out / train.LOCK_FILE).read_text().strip() == str(process.pid)  # left behind, holding nothing
-    assert resume(out, env_steps=stopped + CYCLE) == 0
+    assert resume(out, env_steps=stopped + CYCLE, args=SIGNALLED_ARGS) == 0
     assert logged_steps(out) == csv_steps(out) == list(range(0, stopped + CYCLE + 1, CYCLE))
 
 
