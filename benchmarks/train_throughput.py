@@ -313,14 +313,10 @@ def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict,
         f"the whole task-policy update {parts['task_policy_update_ms']:.2f} (render: {parts['renderer']})"
     ]
     steps_per_cycle = config.turn_length * len(config.method_spec.roles)
-    outside_update = ("physics", "render", "VAE encode", "VICE training")
-    accounted = parts["task_policy_update_ms"] + sum(ms.get(name, 0.0) for name in outside_update)
     for row in cycles:
         per_step = 1e3 * row["seconds_per_cycle"] / steps_per_cycle
         lines.append(
-            f"{seeds:>5} {variant_name(row):>38} {row['program']}: {per_step:.2f} ms per env step in the cycle, "
-            f"{per_step - accounted:.2f} beyond the physics, render, VAE encode, whole update and classifier "
-            "training (acting, the step's writes, the loop and the host callbacks)"
+            f"{seeds:>5} {variant_name(row):>38} {row['program']}: {per_step:.2f} ms per env step in the cycle"
         )
     return lines
 
