@@ -297,9 +297,12 @@ def _same_conv(row: dict, conv: dict) -> bool:
 
 
 def conv_name(row: dict) -> str:
-    reward_obs, settings = row.get("reward_obs", "pixels"), row.get("settings", ())
-    name = f"{row['conv_impl']} {row['conv_dtype']}" + ("" if reward_obs == "pixels" else ", rewards on latents")
-    return name + "".join(f", {setting.removeprefix('iteration.learner.')}" for setting in settings)
+    """The cell's convs, what its rewards read and its `--variant` settings (which name their own
+    reward_obs where they set it)."""
+    settings = [setting.removeprefix("iteration.") for setting in row.get("settings", ())]
+    latent = row.get("reward_obs", "pixels") == "latent" and not any(s.startswith("reward_obs=") for s in settings)
+    name = f"{row['conv_impl']} {row['conv_dtype']}" + (", rewards on latents" if latent else "")
+    return name + "".join(f", {setting.removeprefix('learner.')}" for setting in settings)
 
 
 def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict, cycles: list[dict]) -> list[str]:

@@ -180,6 +180,15 @@ def test_reward_weights_scale_only_the_terms_a_method_gives_each_policy():
         small_config("r3l", rnd_weights=(1.0, float("inf")))
 
 
+def test_train_throughput_names_each_variant_by_what_it_sets():
+    from benchmarks.train_throughput import conv_name
+
+    cell = {"conv_impl": "patches", "conv_dtype": "float32", "reward_obs": "latent"}
+    assert conv_name(cell) == "patches float32, rewards on latents"
+    settings = ("iteration.reward_obs=pixels", "iteration.learner.sac.batch_size=64")
+    assert conv_name({**cell, "settings": settings}) == "patches float32, reward_obs=pixels, sac.batch_size=64"
+
+
 def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():
     from benchmarks.train_throughput import summary_lines
 
