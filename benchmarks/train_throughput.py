@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import time
 from collections.abc import Callable
@@ -170,9 +169,7 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
     if forward.vice is not None:
 
         def classifier_step(train: ts.TrainState, key: jax.Array):
-            encode = (
-                functools.partial(vae.encode, networks.vae, train.vae.params) if config.rewards_read_latent else None
-            )
+            encode = it.goal_encoder(config, networks, train.vae)
             batch_size = learner.vice.batch_size
             policy = train.forward
             return it.classifier_step(
@@ -228,7 +225,13 @@ def main() -> None:
     except ValueError as e:
         parser.error(f"--variant: {e}")
     convs = [
-        {"conv_impl": impl, "conv_dtype": dtype, "reward_obs": reward_obs, "settings": assignments}
+        {
+            "conv_impl": impl,
+            "conv_dtype": dtype,
+            # what the rewards read once the variant's settings apply (they may set it themselves)
+            "reward_obs": with_settings(dataclasses.replace(config, reward_obs=reward_obs), assignments).reward_obs,
+            "settings": assignments,
+        }
         for assignments in settings
         for impl in args.conv_impls
         for dtype in args.conv_dtypes
@@ -297,12 +300,11 @@ def _same_conv(row: dict, conv: dict) -> bool:
 
 
 def conv_name(row: dict) -> str:
-    """The cell's convs, what its rewards read and its `--variant` settings (which name their own
-    reward_obs where they set it)."""
-    settings = [setting.removeprefix("iteration.") for setting in row.get("settings", ())]
-    latent = row.get("reward_obs", "pixels") == "latent" and not any(s.startswith("reward_obs=") for s in settings)
-    name = f"{row['conv_impl']} {row['conv_dtype']}" + (", rewards on latents" if latent else "")
-    return name + "".join(f", {setting.removeprefix('learner.')}" for setting in settings)
+    """The cell's convs, what its rewards read and its `--variant` settings."""
+    reward_obs = row.get("reward_obs", "pixels")
+    name = f"{row['conv_impl']} {row['conv_dtype']}" + ("" if reward_obs == "pixels" else ", rewards on latents")
+    settings = (setting.removeprefix("iteration.").removeprefix("learner.") for setting in row.get("settings", ()))
+    return name + "".join(f", {setting}" for setting in settings)
 
 
 def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict, cycles: list[dict]) -> list[str]:

@@ -427,9 +427,7 @@ def make_iteration(
             if role.extrinsic != "vice":
                 continue
             examples = goals.forward if role.goal == "task" else goals.second
-            encode = (
-                functools.partial(vae.encode, networks.vae, train.vae.params) if config.rewards_read_latent else None
-            )
+            encode = goal_encoder(config, networks, train.vae)
             policy = getattr(train, name)
             classifier, step_metrics = classifier_step(
                 vice_update, policy.vice, examples, replay, replay_of(train, name), batch, step_key, encode
@@ -519,6 +517,12 @@ def make_iteration(
         env_steps_per_cycle=H * E * len(roles),
         program=program,
     )
+
+
+def goal_encoder(config: IterationConfig, networks: ts.Networks, vae_state) -> Callable | None:
+    """What maps goal pixels to what the classifier reads: the frozen VAE's encoder with rewards on
+    latents, else None (it reads the pixels)."""
+    return functools.partial(vae.encode, networks.vae, vae_state.params) if config.rewards_read_latent else None
 
 
 def classifier_step(

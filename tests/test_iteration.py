@@ -186,7 +186,8 @@ def test_train_throughput_names_each_variant_by_what_it_sets():
     cell = {"conv_impl": "patches", "conv_dtype": "float32", "reward_obs": "latent"}
     assert conv_name(cell) == "patches float32, rewards on latents"
     settings = ("iteration.reward_obs=pixels", "iteration.learner.sac.batch_size=64")
-    assert conv_name({**cell, "settings": settings}) == "patches float32, reward_obs=pixels, sac.batch_size=64"
+    pixels = {**cell, "reward_obs": "pixels", "settings": settings}
+    assert conv_name(pixels) == "patches float32, reward_obs=pixels, sac.batch_size=64"
 
 
 def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():
