@@ -51,6 +51,12 @@ def _read_rgb(path: Path, size: int) -> np.ndarray:
             image = image.convert("RGB")
     except (UnidentifiedImageError, OSError, SyntaxError) as error:
         raise GoalImageError(f"{path}: unreadable or corrupt image ({error})") from None
+    return centre_square(image, size)
+
+
+def centre_square(image: Image.Image, size: int) -> np.ndarray:
+    """uint8 (size, size, 3): the largest centred square of `image`, resized with anti-aliasing;
+    how goal photos and camera frames alike become observations."""
     side = min(image.size)
     left, top = (image.width - side) // 2, (image.height - side) // 2
     square = image.crop((left, top, left + side, top + side))
