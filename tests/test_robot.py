@@ -37,6 +37,12 @@ DOCUMENTED = {
 }
 
 
+@pytest.fixture(scope="module")
+def env():
+    """The valve on the C engine, with small images: compiled once for every twin of the module."""
+    return envs.load("valve", physics="c", num_threads=1, image_size=16, supersample=1)
+
+
 @pytest.mark.parametrize("name", DOCUMENTED)
 def test_packets_are_the_documented_bytes(name):
     built, documented = DOCUMENTED[name]
@@ -116,7 +122,7 @@ def test_calibration_round_trips_and_centres_the_joints():
     assert np.abs(ticks_to_joints(joints_to_ticks(joints)) - joints).max() <= np.pi / 4096
 
 
-def test_dclaw_driver_to_the_wire():
+def test_dclaw_driver_to_the_wire(env):
     start = joints_to_ticks(dclaw.RESET_POSE)
     servos = FakeServos(dict(zip(DCLAW_IDS, map(int, start))))
     hand = DClaw(dxl.Bus(servos), clock=ManualClock())
@@ -125,13 +131,13 @@ def test_dclaw_driver_to_the_wire():
         assert servos.value(i, 11, 1) == 3 and servos.value(i, 64, 1) == 1 and servos.value(i, 116, 4) == ticks
     assert [p[7] for p in servos.written[:9]] == [dxl.PING] * 9
 
-    limits = joint_limits(envs.load("valve", physics="c", image_size=None).mj_model)
+    limits = joint_limits(env.mj_model)
     safe = SafeRobot(hand, limits)
     servos.written.clear()
     action = np.array([1, -1, 0.5, 0, 0.2, -0.3, -1, 1, 1], np.float32)
     safe.act(action)
     read, write = servos.written
-    assert read == H("FF FF FD 00 FE 0C 00 82 84 00 04 00 0A 0B 0C 14 15 16 1E 1F 20") + read[-2:]
+    assert read == H("FF FF FD 00 FE 10 00 82 84 00 04 00 0A 0B 0C 14 15 16 1E 1F 20") + read[-2:]
     # The simulator's pipeline by hand: a * (pi/2, pi/3, pi/2), within 0.15 rad of the joint.
     joints = ticks_to_joints(start)
     expected = np.clip(action * dclaw.COMMAND_HALF_RANGE, joints - 0.15, joints + 0.15)
@@ -210,11 +216,6 @@ def test_an_unreachable_camera_is_named(tmp_path):
 # --- the twin and safety ---------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def env():
-    return envs.load("valve", physics="c", num_threads=1, image_size=16, supersample=1)
-
-
 def _run(twin, actions):
     """Each action for one control step through the pipeline, on the twin's manual clock."""
     for action in actions:
@@ -228,11 +229,15 @@ ACTIONS = np.random.default_rng(0).uniform(-1, 1, (6, 9)).astype(np.float32)
 def test_the_twin_without_faults_is_the_simulator(env):
     twin = Twin(env)
     _run(twin, ACTIONS)
-    state = env.reset(jax.random.key(0))
-    for action in ACTIONS:
-        state = env.step(state, jnp.asarray(action))
-    np.testing.assert_allclose(twin.true_state()[0], state.physics.qpos, atol=1e-5)
-    np.testing.assert_array_equal(twin.grab_frame(), env.render(state.physics.qpos))
+
+    @jax.jit
+    def simulate(key, actions):  # qpos alone: XLA computes none of the steps' pixels
+        final = jax.lax.scan(lambda state, a: (env.step(state, a), None), env.reset(key), actions)[0]
+        return final.physics.qpos
+
+    qpos = simulate(jax.random.key(0), jnp.asarray(ACTIONS))
+    np.testing.assert_allclose(twin.true_state()[0], qpos, atol=1e-5)
+    np.testing.assert_array_equal(twin.grab_frame(), jax.jit(env.render)(qpos))
 
 
 def test_latencies_delay_targets_and_observations(env):

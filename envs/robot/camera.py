@@ -27,7 +27,9 @@ def frame_to_image(bgr: np.ndarray, size: int, crop: tuple[float, float, float, 
 
 def check_crop(crop: tuple[float, float, float, float] | None) -> None:
     if crop is not None and not (len(crop) == 4 and 0 <= crop[0] < crop[2] <= 1 and 0 <= crop[1] < crop[3] <= 1):
-        raise RobotError(f"camera crop must be (left, top, right, bottom) fractions with left < right, top < bottom: {crop}")
+        raise RobotError(
+            f"camera crop must be (left, top, right, bottom) fractions with left < right, top < bottom: {crop}"
+        )
 
 
 class OpenCVCamera:

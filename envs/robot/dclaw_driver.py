@@ -15,8 +15,16 @@ import math
 import numpy as np
 
 from envs import dclaw
-from envs.robot.dynamixel import BROADCAST_ID, STATUS, SYNC_READ, SYNC_WRITE, Bus, packet
-from envs.robot.dynamixel import sync_read_params, sync_write_params
+from envs.robot.dynamixel import (
+    BROADCAST_ID,
+    STATUS,
+    SYNC_READ,
+    SYNC_WRITE,
+    Bus,
+    packet,
+    sync_read_params,
+    sync_write_params,
+)
 from envs.robot.protocol import PERIOD, Clock, RobotError, WallClock
 
 # Motor ids of FF, MF and TH, J0 to J2 each (the simulator's joint order).
@@ -47,7 +55,9 @@ def bus_time_per_step(baud: int, ids: tuple[int, ...] = DCLAW_IDS) -> float:
     after its return delay, and the Sync Write; 10 bits a byte (start, 8 data, stop)."""
     read = len(packet(BROADCAST_ID, SYNC_READ, sync_read_params(PRESENT_POSITION, POSITION_SIZE, ids)))
     answers = len(ids) * len(packet(ids[0], STATUS, bytes(1 + POSITION_SIZE)))
-    write = len(packet(BROADCAST_ID, SYNC_WRITE, sync_write_params(GOAL_POSITION, POSITION_SIZE, dict.fromkeys(ids, 0))))
+    write = len(
+        packet(BROADCAST_ID, SYNC_WRITE, sync_write_params(GOAL_POSITION, POSITION_SIZE, dict.fromkeys(ids, 0)))
+    )
     return (read + answers + write) * 10 / baud + len(ids) * RETURN_DELAY
 
 

@@ -142,8 +142,10 @@ class Twin:
         model = env.mj_model
         substeps = whole_multiple(config.tick, model.opt.timestep)
         if not substeps:
-            raise RobotError(f"twin setting tick={config.tick * 1000:g} ms is not a whole number of the model's "
-                             f"{model.opt.timestep * 1000:g} ms timesteps")
+            raise RobotError(
+                f"twin setting tick={config.tick * 1000:g} ms is not a whole number of the model's "
+                f"{model.opt.timestep * 1000:g} ms timesteps"
+            )
         self.ticks_per_period = divides("tick", config.tick, PERIOD, "the control period")
         observation_delay = ticks_in("observation_latency", config.observation_latency, config.tick)
         self._step, self._render, start = _programs(env, substeps)
