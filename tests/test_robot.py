@@ -116,6 +116,23 @@ class FakeServos:
         return int.from_bytes(self.tables[servo][address : address + size], "little", signed=True)
 
 
+def test_a_stray_byte_is_skipped_and_a_servo_error_is_named():
+    servos = FakeServos({1: -100})
+    write = servos.writePort
+
+    def noisy_line(raw):
+        written = write(raw)
+        servos.replies = H("00 FF") + servos.replies
+        return written
+
+    servos.writePort = noisy_line
+    assert dxl.Bus(servos).sync_read(132, 4, (1,)) == {1: -100}
+    with pytest.raises(dxl.DynamixelError, match="servo 1 reports access error"):
+        dxl.check_status(dxl.Status(1, 7, b""), 1)
+    with pytest.raises(dxl.DynamixelError, match="hardware alert"):
+        dxl.check_status(dxl.Status(1, 0x80, b""), 1)
+
+
 def test_calibration_round_trips_and_centres_the_joints():
     assert list(joints_to_ticks(np.zeros(9))) == [1024, 2048, 2048] * 3
     joints = dclaw.RESET_POSE
@@ -336,6 +353,8 @@ def test_the_watchdog_holds_when_actions_stop(env):
     np.testing.assert_allclose(safe.last_target, np.clip(twin.read_joints(), safe.low, safe.high))
     safe.act(np.zeros(9, np.float32))
     assert not safe.holding
+    with pytest.raises(ValueError, match=r"shape \(9,\)"):
+        safe.act(np.zeros(3, np.float32))
 
 
 def test_the_watchdog_thread_holds_on_the_wall_clock(env):

@@ -66,7 +66,10 @@ _action_to_ctrl = jax.jit(dclaw.action_to_ctrl)
 def action_to_targets(action: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
     """The simulator's action pipeline (`envs.dclaw.action_to_ctrl`) on host arrays: joint targets,
     the clipped normalized action, and whether any entry was non-finite."""
-    targets, clean, non_finite = _action_to_ctrl(np.asarray(action, np.float32), np.asarray(joints, np.float32))
+    action = np.asarray(action, np.float32)
+    if action.shape != (dclaw.NUM_JOINTS,):
+        raise ValueError(f"a robot's action has shape ({dclaw.NUM_JOINTS},), got {action.shape}")
+    targets, clean, non_finite = _action_to_ctrl(action, np.asarray(joints, np.float32))
     return np.asarray(targets), np.asarray(clean), bool(non_finite)
 
 
