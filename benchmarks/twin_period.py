@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from envs.robot import SafeRobot, TwinConfig, WallClock, joint_limits, make_twin
+from envs.robot import SafeRobot, TwinConfig, joint_limits, make_twin
 from envs.robot.protocol import PERIOD
 
 
@@ -33,7 +33,7 @@ def busiest_processes(count: int = 8) -> list[str]:
 
 
 def run(task: str, seconds: float, speed: float, seed: int = 0) -> dict:
-    twin = make_twin(task, TwinConfig(seed=seed), WallClock(speed=speed))
+    twin = make_twin(task, TwinConfig(seed=seed), speed=speed)
     hand = SafeRobot(twin, joint_limits(twin.env.mj_model))
     rng = np.random.default_rng(seed)
     hand.act(np.zeros(9, np.float32))  # compiles the action pipeline before the clock starts

@@ -17,7 +17,7 @@ from envs.robot import dynamixel as dxl
 from envs.robot.dclaw_driver import DCLAW_IDS, DClaw, check_baud, joints_to_ticks, open_dclaw, ticks_to_joints
 from envs.robot.protocol import ManualClock, RobotError, WallClock, action_to_targets, joint_limits
 from envs.robot.safety import RobotStopped, SafeRobot, SafetyConfig, stop_on_signals
-from envs.robot.twin import Twin, TwinConfig
+from envs.robot.twin import Twin, TwinConfig, make_twin
 
 H = bytes.fromhex
 
@@ -312,6 +312,13 @@ def test_noise_and_drops_are_seeded_and_independent(env):
 def test_settings_the_clock_cannot_keep_are_named(settings, named):
     with pytest.raises(RobotError, match=named):
         TwinConfig(**settings)
+
+
+def test_a_twin_without_images_has_no_camera():
+    twin = make_twin("valve", image_size=None)
+    assert isinstance(twin.clock, ManualClock) and twin.read_joints().shape == (9,)
+    with pytest.raises(RobotError, match="no camera"):
+        twin.grab_frame()
 
 
 def test_a_speed_the_machine_cannot_keep_is_named(env):

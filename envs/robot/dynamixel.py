@@ -179,13 +179,14 @@ class Bus:
         servos do not answer it."""
         self._send(BROADCAST_ID, SYNC_WRITE, sync_write_params(address, size, values))
 
-    def sync_read(self, address: int, size: int, ids: tuple[int, ...], signed: bool = True) -> dict[int, int]:
-        """`size` bytes at `address` of each servo of `ids`, which answer in that order."""
+    def sync_read(self, address: int, size: int, ids: tuple[int, ...]) -> dict[int, int]:
+        """`size` bytes at `address` of each servo of `ids`, which answer in that order, as signed
+        integers (the present position of a servo past its zero, in multi-turn modes, is negative)."""
         self._send(BROADCAST_ID, SYNC_READ, sync_read_params(address, size, ids))
         values = {}
         for servo_id in ids:
             params = self._receive(servo_id).params
             if len(params) != size:
                 raise DynamixelError(f"servo {servo_id} answered {len(params)} bytes, expected {size}")
-            values[servo_id] = int.from_bytes(params, "little", signed=signed)
+            values[servo_id] = int.from_bytes(params, "little", signed=True)
         return values

@@ -28,7 +28,7 @@ import numpy as np
 import envs
 from envs import dclaw, physics
 from envs.env import Env
-from envs.robot.protocol import PERIOD, Clock, ManualClock, RobotError
+from envs.robot.protocol import PERIOD, Clock, ManualClock, RobotError, WallClock
 
 # Of a wall-clock control period, the share the twin may spend simulating and rendering: the rest
 # is the actor's (its policy, its safety checks) and slack for the scheduler.
@@ -223,6 +223,8 @@ class Twin:
         self._pending.clear()
 
 
-def make_twin(task: str, config: TwinConfig = TwinConfig(), clock: Clock | None = None, **env_overrides) -> Twin:
-    """The twin of `task` on the C engine; `env_overrides` go to `envs.load` (image_size, ...)."""
+def make_twin(task: str, config: TwinConfig = TwinConfig(), speed: float | None = None, **env_overrides) -> Twin:
+    """The twin of `task` on the C engine, paced at `speed` times real time (`WallClock`), or
+    unpaced for None (`ManualClock`); `env_overrides` go to `envs.load` (image_size, ...)."""
+    clock = ManualClock() if speed is None else WallClock(speed)
     return Twin(envs.load(task, physics="c", num_threads=1, **env_overrides), config, clock)
