@@ -152,12 +152,13 @@ class Twin:
         self.rngs = dict(zip(STREAMS, map(np.random.default_rng, np.random.SeedSequence(config.seed).spawn(4))))
         self.qpos, self.qvel = (np.asarray(x) for x in start(jax.random.key(config.seed)))
         self.ctrl = self.qpos[: dclaw.NUM_JOINTS].copy()  # the servos hold the start pose
-        self.ticks = 0
-        self._pending: collections.deque[tuple[int, np.ndarray]] = collections.deque()
-        self._history = collections.deque([(0, self.qpos)], maxlen=observation_delay + 2)
         speed = getattr(self.clock, "speed", None)
         if speed is not None:
             check_rate(self._period_cost(), speed, env.name)
+        # The twin starts now: the time its compilation took is not simulated.
+        self.ticks = self._now_tick()
+        self._pending: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        self._history = collections.deque([(self.ticks, self.qpos)], maxlen=observation_delay + 2)
 
     def _period_cost(self) -> float:
         """Wall seconds to simulate one control period and render a frame, compiled, best of three;
