@@ -1,6 +1,6 @@
 """A robot behind one small protocol: the D'Claw on its Dynamixel servos, or its digital twin.
 
-    twin = envs.robot.make_twin("valve", TwinConfig(action_latency=0.03), speed=10)
+    twin = envs.robot.make_twin("valve", TwinConfig(action_latency=0.03), speed=3)
     hand = SafeRobot(twin, joint_limits(twin.env.mj_model), SafetyConfig(stop_file="STOP"))
     last_action = hand.act(action)          # one 10 Hz control step, through the safety layer
     hand.robot.read_joints(), hand.robot.grab_frame()
