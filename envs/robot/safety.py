@@ -130,7 +130,7 @@ class SafeRobot:
         with self._lock:
             self._park_if_asked()
             if self.stopped:
-                raise RobotStopped(self.events[-1].cause)
+                raise RobotStopped(f"the hand is parked: {self._stop_cause}")
             targets, clean, non_finite = action_to_targets(action, self.robot.read_joints())
             if non_finite:
                 self._event("non_finite_action", "an action with non-finite entries; they were set to 0")
@@ -164,6 +164,7 @@ class SafeRobot:
             self._park(cause)
 
     def _park(self, cause: str) -> None:
+        self._stop_cause = cause
         self._event("stop", cause)
         deadline = self.clock.now() + self.config.park_timeout
         next_step = self.clock.now()
