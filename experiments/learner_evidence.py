@@ -7,7 +7,9 @@
 * VICE: held-out AUC of goal examples against random-state images, per task (target >= 0.95).
 * RND: after training on one set of images, the error on it falls and stays higher on unseen ones.
 * VAE: reconstruction loss falls, and a linear probe from the frozen latent mean reaches held-out
-  R^2 >= 0.8 on the object's pose: (cos, sin) of the valve angle; (x, y, cos, sin) of the free object.
+  R^2 >= 0.8 on the object's pose: (cos, sin) of the valve angle; (x, y, cos, sin) of the free object;
+  each bead's offset. `--image-size` and `--vae-filters` probe a profile's smaller VAE (the `cpu`
+  profile's: 16 and 32 32 32).
   `--vae-betas` trains one VAE per beta on the same images. Beside the pass test, two diagnostics
   say why a probe fails: a linear probe from the raw pixels (how linear the pose is in the image)
   and a k-nearest-neighbour probe from the latent (whether the latent holds the pose at all).
@@ -40,7 +42,8 @@ from r3l_jax import rnd, vae, vice
 from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS, Config, pixel_obs_spec
 
 GOAL_ANGLE_TOLERANCE = 0.15
-PROBE_TASKS = {"valve": ("angle",), "free_object": ("x", "y", "angle")}
+BEADS = tuple(f"bead_{i}" for i in range(4))
+PROBE_TASKS = {"valve": ("angle",), "free_object": ("x", "y", "angle"), "beads": BEADS}
 
 
 def split_images(result) -> tuple[jax.Array, dict]:
@@ -69,12 +72,15 @@ def synthetic_source(size: int):
     return goals, random_states
 
 
-def task_source():
-    """(goal_examples, random_state_images) of the real tasks: pixels from `envs.goals`, and the
-    object's pose, read off the end of `state_obs`, as probe labels."""
+def task_source(size: int):
+    """(goal_examples, random_state_images) of the real tasks: `size`-pixel images from
+    `envs.goals`, and the object's pose (each bead's offset), read off the end of `state_obs`, as
+    probe labels."""
     from envs import goals
 
     def pose_labels(task, state_obs):
+        if task == "beads":
+            return dict(zip(BEADS, state_obs[:, -len(BEADS) :].T))
         cos, sin = state_obs[:, -2], state_obs[:, -1]
         labels = {"angle": np.arctan2(sin, cos)}
         if task == "free_object":
@@ -82,10 +88,11 @@ def task_source():
         return labels
 
     def goal_examples(task, key, n):
-        return goals.make_goal_examples(task, key, n)["pixels"]
+        return goals.make_goal_examples(task, key, n, image_size=size)["pixels"]
 
     def random_states(task, key, n, independent=False):
-        batch = goals.make_random_state_images(task, key, n, per_rollout=1 if independent else goals.DECISIONS)
+        per_rollout = 1 if independent else goals.DECISIONS
+        batch = goals.make_random_state_images(task, key, n, per_rollout=per_rollout, image_size=size)
         return batch["pixels"], pose_labels(task, batch["state_obs"])
 
     return goal_examples, random_states
@@ -257,6 +264,10 @@ def main() -> None:
     parser.add_argument("--vice-steps", type=int, default=500)
     parser.add_argument("--rnd-steps", type=int, default=300)
     parser.add_argument("--vae-steps", type=int, default=3000)
+    parser.add_argument("--image-size", type=int, choices=(16, 32, 64), default=32)
+    parser.add_argument(
+        "--vae-filters", type=int, nargs="+", help="encoder and decoder filters (default: the authors' 64 64 32)"
+    )
     parser.add_argument("--vae-batch", type=int, default=256)
     parser.add_argument("--vae-lr", type=float, default=1e-4)
     parser.add_argument("--vae-latent", type=int, default=16, help="the authors: 16 fixed valve, 32 free object")
@@ -269,7 +280,10 @@ def main() -> None:
     parser.add_argument("--conv-dtype", choices=CONV_DTYPES, default="float32")
     args = parser.parse_args()
     use_tasks = args.images == "tasks" or (args.images == "auto" and importlib.util.find_spec("envs.goals"))
-    config = Config(obs=pixel_obs_spec(32), conv_dtype=args.conv_dtype)
+    config = Config(obs=pixel_obs_spec(args.image_size), conv_dtype=args.conv_dtype)
+    filters = (
+        {} if args.vae_filters is None else dict.fromkeys(("conv_filters", "deconv_filters"), tuple(args.vae_filters))
+    )
     vae_config = dataclasses.replace(
         config.vae,
         batch_size=args.vae_batch,
@@ -278,9 +292,10 @@ def main() -> None:
         upsampling=args.vae_upsampling,
         encoder_head=args.vae_encoder_head,
         likelihood=args.vae_likelihood,
+        **filters,
     )
     config = dataclasses.replace(config, vae=vae_config)
-    source = task_source() if use_tasks else synthetic_source(32)
+    source = task_source(args.image_size) if use_tasks else synthetic_source(args.image_size)
     results = {
         "command": " ".join(["python -m experiments.learner_evidence", *sys.argv[1:]]),
         "device": jax.devices()[0].device_kind,
