@@ -5,7 +5,8 @@
     python -m experiments.train --out runs/x --resume        # the same, with the rest read from its config.json
     python -m experiments.train ... --goal-images photos/    # your own goal photos for VICE
 
-The run directory holds `config.json` (the resolved config), the cached goal examples and VAE
+The run directory holds `config.json` (the resolved config, and under `provenance` the commit and
+library versions of each process that started or resumed the run), the cached goal examples and VAE
 images, `metrics.jsonl` / `metrics.csv` (TensorBoard events too with the `tensorboard` extra),
 `checkpoints/<env step>/` and, when the run is complete, `summary.json`. While a process trains in
 it, `.lock` holds that process's pid, and another is refused. Ctrl-C or SIGTERM stops a run after
@@ -49,13 +50,16 @@ from experiments.profiles import (
     evaluation_interval,
     make_run_config,
 )
-from r3l_jax import checkpoint, counters, methods, sharding, vae
+from r3l_jax import checkpoint, counters, methods, provenance, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS
 from r3l_jax.run_log import MetricsWriter, Progress, log_problem, named_in_errors, replace_file, show_messages
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
+# The key of config.json and summary.json that lists which code made the run: not a setting, so
+# a resume neither compares it nor reads it (a run started at one commit may go on at another).
+PROVENANCE = "provenance"
 LOCK_FILE = ".lock"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -201,8 +205,25 @@ def run_dict(config: RunConfig, seeds: int) -> dict:
     return {"seeds": seeds, **checkpoint.config_to_dict(config)}
 
 
-def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> None:
+def split_provenance(stored: dict) -> tuple[dict, list]:
+    """A stored config.json as (the run's config, its provenance records); a run written before
+    runs recorded their provenance has none."""
+    config = dict(stored)
+    history = config.pop(PROVENANCE, [])
+    return config, history if isinstance(history, list) else [history]
+
+
+def run_provenance(from_env_step: int) -> dict:
+    """The provenance record of this process, which trains the run on from `from_env_step`."""
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    return provenance.provenance() | {"from_env_step": from_env_step, "started": started}
+
+
+def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> list[dict]:
+    """Check `run_dir` against the run `wanted` and write its config.json; the run's provenance
+    records, one for each process that started or resumed it, this one's last."""
     stored_path = run_dir / CONFIG_FILE
+    history, done = [], None
     if holds_files(run_dir):
         if not resume:
             raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
@@ -212,6 +233,9 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
             stored = json.loads(stored_path.read_text())
         except json.JSONDecodeError as error:
             raise RunError(f"{stored_path} is unreadable: {error}") from error
+        if not isinstance(stored, dict):
+            raise RunError(f"{stored_path} does not hold a run's config")
+        stored, history = split_provenance(stored)
         differences = checkpoint.config_differences(stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
@@ -222,10 +246,13 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
         damage = None if done is None else log_problem(run_dir, range(0, done + 1, per_cycle))
         if damage:
             raise RunError(f"{damage} (checkpoint {done} needs a record of every cycle up to it); nothing was changed")
+    history = [*history, run_provenance(0 if done is None else done)]
     sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
     if sharding.is_writer():
         run_dir.mkdir(parents=True, exist_ok=True)
-        replace_file(stored_path, json.dumps(wanted, indent=2))  # a resumed run's schedule replaces the old one
+        # A resumed run's schedule replaces the old one.
+        replace_file(stored_path, json.dumps(wanted | {PROVENANCE: history}, indent=2))
+    return history
 
 
 def cache_problem(path: Path, task: str, image_size: int, count: int) -> str | None:
@@ -467,7 +494,7 @@ def train_in_held_dir(
     mesh = sharding.seed_mesh(seeds)
     iteration = it.make_iteration(config.iteration, seeds, mesh=mesh)
     per_cycle = iteration.env_steps_per_cycle
-    prepare_run_dir(run_dir, wanted, resume, per_cycle)
+    history = prepare_run_dir(run_dir, wanted, resume, per_cycle)
     restored = checkpoint.latest_step(run_dir) if resume else None
     goals = sharding.replicate(goal_examples(run_dir, config, photos, resumed=restored is not None), mesh)
     evaluate = it.make_evaluate(iteration, seeds)
@@ -532,6 +559,7 @@ def train_in_held_dir(
         "env_steps": final_env_steps,
         "eval_measure": np.asarray(last_eval["eval/measure"]).tolist(),
         "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
+        PROVENANCE: history,
     }
     if sharding.is_writer():
         with named_in_errors(run_dir / "videos"):
@@ -659,6 +687,7 @@ def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
         raise RunError(f"{path} is unreadable: {error}") from error
     if not isinstance(stored, dict) or not isinstance(stored.get("seeds"), int):
         raise RunError(f"{path} does not hold a run's config (no seed count)")
+    stored, _ = split_provenance(stored)
     seeds = stored.pop("seeds")
     try:
         for dotted, value in ADDED_FIELDS.items():

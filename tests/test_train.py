@@ -18,7 +18,7 @@ import pytest
 
 from experiments import evaluate, train
 from experiments.profiles import ADDED_FIELDS
-from r3l_jax import checkpoint
+from r3l_jax import checkpoint, provenance
 
 ARGS = [
     "--task",
@@ -124,11 +124,29 @@ def test_a_checkpoint_evaluated_again_gives_the_numbers_the_run_logged(whole, tm
     assert "no checkpoint at step 7; it has 35, 40" in capsys.readouterr().err
 
 
+def test_config_and_summary_record_the_code_that_made_the_run(whole):
+    config = json.loads((whole / train.CONFIG_FILE).read_text())
+    summary = json.loads((whole / train.SUMMARY_FILE).read_text())
+    assert config[train.PROVENANCE] == summary[train.PROVENANCE]
+    (record,) = config[train.PROVENANCE]
+    commit, _ = provenance.git_state()
+    assert record["commit"] == commit and record["from_env_step"] == 0
+    assert record["versions"] == provenance.package_versions()
+    # The checkpoints hold the config alone: what a resume compares.
+    assert train.PROVENANCE not in checkpoint.load_config(whole)
+
+
+def provenance_of(run_dir: Path) -> list[dict]:
+    return json.loads((run_dir / train.CONFIG_FILE).read_text())[train.PROVENANCE]
+
+
 def forget_later_fields(run_dir: Path) -> None:
-    """Make `run_dir` look written before `iteration.overlap_physics` and the `ADDED_FIELDS` existed,
-    those that hold their old value (a run with another value cannot predate its key)."""
+    """Make `run_dir` look written before `iteration.overlap_physics`, the `ADDED_FIELDS` and the
+    provenance existed, those fields that hold their old value (a run with another value cannot
+    predate its key)."""
     for path in [run_dir / train.CONFIG_FILE, *(run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG_FILE}")]:
         stored = json.loads(path.read_text())
+        stored.pop(train.PROVENANCE, None)
         for dotted in ("iteration.overlap_physics", *ADDED_FIELDS):
             *parents, name = dotted.split(".")
             group = functools.reduce(dict.__getitem__, parents, stored)
@@ -150,8 +168,16 @@ def test_a_finished_run_resumed_with_more_env_steps_equals_the_longer_run(whole,
     for a, b in zip(checkpoint_arrays(whole), checkpoint_arrays(extended), strict=True):
         np.testing.assert_array_equal(a, b)
     assert json.loads((extended / train.SUMMARY_FILE).read_text())["env_steps"] == 40
-    # Resumed at its last step, a run only evaluates and writes its summary again.
+    assert [r["from_env_step"] for r in provenance_of(extended)] == [20]
+    # Resumed at its last step, a run only evaluates and writes its summary again; a run made at
+    # another commit resumes, and each resume adds its own record.
+    config = json.loads((extended / train.CONFIG_FILE).read_text())
+    config[train.PROVENANCE][0] |= {"commit": "f" * 40, "dirty": True}
+    (extended / train.CONFIG_FILE).write_text(json.dumps(config))
     assert train.main([*ARGS, "--out", str(extended), "--env-steps", "40", "--resume"]) == 0
+    history = provenance_of(extended)
+    assert [(r["commit"], r["from_env_step"]) for r in history] == [("f" * 40, 20), (provenance.git_state()[0], 40)]
+    assert json.loads((extended / train.SUMMARY_FILE).read_text())[train.PROVENANCE] == history
 
 
 @pytest.mark.parametrize(
