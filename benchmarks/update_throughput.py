@@ -120,7 +120,8 @@ def rnd_case(name: str, config: Config) -> Case:
 
     def init(key):
         k_state, k_obs = jax.random.split(key)
-        return rnd.init(networks, config, k_state), random_observation(config.rnd_obs, k_obs, config.rnd.batch_size)
+        # The batch a run's predictor trains on: its policy's SAC batch.
+        return rnd.init(networks, config, k_state), random_observation(config.rnd_obs, k_obs, config.sac.batch_size)
 
     return make_case(name, init, lambda state, obs, key: update(state, obs)[0])
 

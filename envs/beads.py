@@ -104,5 +104,4 @@ TASK = Task(
     measures_toward=measures_toward,
     state_features=lambda offsets: offsets,
     sample_start=sample_start,
-    horizon=50,
 )

@@ -143,5 +143,4 @@ TASK = Task(
     measures_toward=measures_toward,
     state_features=state_features,
     sample_start=sample_start,
-    horizon=50,
 )

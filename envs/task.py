@@ -36,7 +36,6 @@ class Task:
     measures_toward: Callable[[jax.Array, jax.Array], dict[str, jax.Array]]
     state_features: Callable[[jax.Array], jax.Array]
     sample_start: Callable[[jax.Array], jax.Array]
-    horizon: int
 
     @property
     def object_state_size(self) -> int:

@@ -68,5 +68,4 @@ TASK = Task(
     measures_toward=measures_toward,
     state_features=state_features,
     sample_start=sample_start,
-    horizon=50,
 )

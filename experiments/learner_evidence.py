@@ -170,7 +170,8 @@ def rnd_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
     error = jax.jit(rnd.make_error(networks))
     before = float(jnp.mean(error(state.predictor_params, state.target_params, seen)))
     update = jax.jit(rnd.make_update(networks, config))
-    for index in minibatches(keys[3], n, config.rnd.batch_size, steps):
+    # The batch a run's predictor trains on: its policy's SAC batch.
+    for index in minibatches(keys[3], n, config.sac.batch_size, steps):
         state, _, _ = update(state, {k: v[index] for k, v in seen.items()})
     after_seen = float(jnp.mean(error(state.predictor_params, state.target_params, seen)))
     after_unseen = float(jnp.mean(error(state.predictor_params, state.target_params, unseen)))

@@ -10,8 +10,8 @@ Profiles:
   of the render and conv work; the valve's angle, the beads and the object's pose stay legible,
   see `envs.show`), conv trunks of 16 filters instead of 64, MLPs of 128 units instead of 512 (the
   SAC MLPs, not the convs, were the largest cost on 2 cores: 16 ms per seed-update at 256 units),
-  a SAC batch of 128 and VICE and RND batches of 64, a 100 K replay, a VAE of 32 filters
-  pretrained for 2,000 steps on 2,000 images.
+  a SAC batch of 128 (RND's predictor trains on the same batch) and a VICE batch of 64, a 100 K
+  replay, a VAE of 32 filters pretrained for 2,000 steps on 2,000 images.
   Three options beyond the paper, applied to every method alike, make it learn (measured on the
   valve, R3L, 3 seeds: `experiments/results/valve_options_cpu_2core/`): the VICE classifier and
   RND read the frozen VAE's latent (`reward_obs="latent"`: no convolution in any update, 1.80x
@@ -59,6 +59,9 @@ ADDED_FIELDS = {
     "iteration.learner.vice.obs": None,
     "iteration.learner.extrinsic_reward_centering": False,
 }
+# Config keys of settings removed because no code read them: a run directory written with one
+# resumes whatever it held, since it changed no number.
+REMOVED_FIELDS = ("iteration.learner.rnd.batch_size", "iteration.learner.vice.steps_per_epoch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +102,7 @@ def _cpu_learner(task: str) -> Config:
             base.sac, conv_filters=convs, hidden=(128, 128), batch_size=128, n_step=3, critic_layer_norm=True
         ),
         vice=dataclasses.replace(base.vice, conv_filters=convs, hidden=(128,), batch_size=64),
-        rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(128,), embedding_dim=64, batch_size=64),
+        rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(128,), embedding_dim=64),
         vae=dataclasses.replace(base.vae, conv_filters=(32, 32, 32), deconv_filters=(32, 32, 32), batch_size=128),
     )
 

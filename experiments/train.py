@@ -45,6 +45,7 @@ from experiments.profiles import (
     ADDED_FIELDS,
     EVALUATIONS_PER_RUN,
     PROFILES,
+    REMOVED_FIELDS,
     RESUMABLE_CHANGES,
     RunConfig,
     evaluation_interval,
@@ -236,7 +237,9 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
         if not isinstance(stored, dict):
             raise RunError(f"{stored_path} does not hold a run's config")
         stored, history = split_provenance(stored)
-        differences = checkpoint.config_differences(stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
+        differences = checkpoint.config_differences(
+            stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS, removed=REMOVED_FIELDS
+        )
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
         done = checkpoint.latest_step(run_dir)
@@ -447,6 +450,7 @@ def restored_states(
             step=step,
             ignore=RESUMABLE_CHANGES,
             added=ADDED_FIELDS,
+            removed=REMOVED_FIELDS,
         )
     except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError, FileNotFoundError) as error:
         raise RunError(str(error)) from error
@@ -675,7 +679,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
     """The config and seed count in a run directory's config.json; a key added since it was
-    written reads as `ADDED_FIELDS` says, any other absent key as its default."""
+    written reads as `ADDED_FIELDS` says, any other absent key as its default, and a key of
+    `REMOVED_FIELDS` is dropped."""
     path = run_dir / CONFIG_FILE
     try:
         stored = json.loads(path.read_text())
@@ -693,6 +698,9 @@ def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
         for dotted, value in ADDED_FIELDS.items():
             *parents, name = dotted.split(".")
             functools.reduce(lambda group, key: group.setdefault(key, {}), parents, stored).setdefault(name, value)
+        for dotted in REMOVED_FIELDS:
+            *parents, name = dotted.split(".")
+            functools.reduce(lambda group, key: group.get(key, {}), parents, stored).pop(name, None)
         return overrides.from_json(RunConfig, stored, "config"), seeds
     except (TypeError, AttributeError, ValueError) as error:
         raise RunError(f"{path} does not hold a run config this version can read: {error}") from error

@@ -250,12 +250,17 @@ def _show(value) -> str:
 
 
 def config_differences(
-    stored: dict, current: dict, ignore: tuple[str, ...] = (), added: Mapping[str, Any] | None = None
+    stored: dict,
+    current: dict,
+    ignore: tuple[str, ...] = (),
+    added: Mapping[str, Any] | None = None,
+    removed: tuple[str, ...] = (),
 ) -> list[str]:
     """'dotted.key: checkpoint A, this run B' for every key whose value differs (nested dicts
     flattened), but the dotted keys in `ignore`. A dotted key of `added` that `stored` lacks reads
-    as its value there: the value every run had before the key existed."""
-    a = {**(added or {}), **_flatten_dict(stored)}
+    as its value there: the value every run had before the key existed. A dotted key of `removed`
+    is dropped from `stored`: a setting this version no longer has."""
+    a = {k: v for k, v in {**(added or {}), **_flatten_dict(stored)}.items() if k not in removed}
     b = _flatten_dict(json.loads(json.dumps(current)))
     return [
         f"{k}: checkpoint {_show(a.get(k, _ABSENT))}, this run {_show(b.get(k, _ABSENT))}"
@@ -333,6 +338,7 @@ def restore(
     step: int | None = None,
     ignore: tuple[str, ...] = (),
     added: Mapping[str, Any] | None = None,
+    removed: tuple[str, ...] = (),
 ):
     """Read a checkpoint (the newest when `step` is None) into the structure of `like`; returns (state, step).
 
@@ -340,13 +346,13 @@ def restore(
     its builder. Raises CheckpointMismatch when the stored config differs from `config`,
     CheckpointError when the checkpoint is unreadable or its tree, shapes or dtypes differ from `like`,
     and FileNotFoundError when there is no such checkpoint. Config keys in `ignore` may differ; the
-    stored config may lack those of `added` (see `config_differences`).
+    stored config may lack those of `added` and hold those of `removed` (see `config_differences`).
     """
     step_dir, step = _step_dir(run_dir, step)
     if not _is_complete(step_dir):
         missing = [n for n in (CONFIG_FILE, MANIFEST_FILE) if not (step_dir / n).is_file()]
         raise CheckpointError(f"checkpoint {step_dir} is incomplete: missing {', '.join(missing)}")
-    differences = config_differences(_read_json(step_dir / CONFIG_FILE, step_dir), config, ignore, added)
+    differences = config_differences(_read_json(step_dir / CONFIG_FILE, step_dir), config, ignore, added, removed)
     if differences:
         raise CheckpointMismatch(f"checkpoint {step_dir} was written with another config: " + "; ".join(differences))
 

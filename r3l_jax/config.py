@@ -157,14 +157,13 @@ class VICEConfig:
     # Per class: each VICE step sees `batch_size` goal examples and `batch_size` replay images, as
     # in the authors' code (128 + 128).
     batch_size: int = 128
-    steps_per_epoch: int = 5
     # 'images_and_labels' is mixup as published (Zhang et al. 2018) and as the paper says; the
     # authors' code assigned the mixed images to a misspelled variable, so only the labels were
     # mixed: 'labels_only' reproduces that. 'none' turns mixup off.
     mixup: Literal["images_and_labels", "labels_only", "none"] = "images_and_labels"
 
     def __post_init__(self):
-        _check(self, "> 0", "conv_filters", "hidden", "learning_rate", "batch_size", "steps_per_epoch")
+        _check(self, "> 0", "conv_filters", "hidden", "learning_rate", "batch_size")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +176,7 @@ class RNDConfig:
     embedding_dim: int = 512
     # The paper's bold value; the authors' code used 1e-4.
     learning_rate: float = 3e-4
-    batch_size: int = 256
+    # No batch size: the predictor trains on each SAC batch of its policy, as in the authors' code.
     # Every weight and bias of the frozen target is redrawn from N(0, target_init_std**2), as in
     # the authors' code; the predictor keeps Flax's default initialisation.
     target_init_std: float = 0.1
@@ -188,7 +187,7 @@ class RNDConfig:
     reward_clip: float = 1000.0
 
     def __post_init__(self):
-        positive = ("conv_filters", "hidden", "embedding_dim", "learning_rate", "batch_size", "target_init_std")
+        positive = ("conv_filters", "hidden", "embedding_dim", "learning_rate", "target_init_std")
         _check(self, "> 0", *positive, "reward_clip")
 
 
@@ -274,7 +273,7 @@ def tiny(config: Config = Config()) -> Config:
         config,
         sac=dataclasses.replace(config.sac, conv_filters=(4, 4), hidden=(16, 16), batch_size=8),
         vice=dataclasses.replace(config.vice, conv_filters=(4, 4), hidden=(16,), batch_size=8),
-        rnd=dataclasses.replace(config.rnd, conv_filters=(4, 4), hidden=(16,), embedding_dim=8, batch_size=8),
+        rnd=dataclasses.replace(config.rnd, conv_filters=(4, 4), hidden=(16,), embedding_dim=8),
         vae=dataclasses.replace(
             config.vae, conv_filters=(4, 4, 4), deconv_filters=(4, 4, 4), latent_dim=4, batch_size=8
         ),

@@ -162,7 +162,7 @@ def make_train_state(
 def make_policy_update(
     networks: Networks, config: Config, replay: Replay, weights: RewardWeights
 ) -> Callable[..., tuple[PolicyState, dict]]:
-    """`update(policy_state, key, vae_params=None, replay_state=None) -> (policy_state, metrics)`:
+    """`update(policy_state, key, replay_state=None) -> (policy_state, metrics)`:
     Algorithm 1's per-env-step update of one policy.
 
     Samples a batch from the policy's own replay (or from `replay_state`, a buffer it shares);
@@ -171,8 +171,9 @@ def make_policy_update(
     of the same turn, summed into the n-step return); takes one RND predictor step on the batch of
     s_t; updates both running scales; takes one SAC step. The VICE classifier is trained separately
     (`vice.make_update`, n_VICE after every turn).
-    With `vae_params`, the replay holds images and SAC sees their frozen latents
-    (`config.SACConfig.obs = latent_obs_spec(...)`); VICE and RND still see the images.
+    A method with the frozen VAE stores each observation's latent in the replay at collection, so
+    SAC reads it from the batch (`config.SACConfig.obs = latent_obs_spec(...)`) and no update runs
+    the encoder.
     """
     updates = make_updates(networks, config)
     vice_reward = None if networks.vice is None else vice.make_reward(networks.vice, config)
@@ -180,7 +181,7 @@ def make_policy_update(
     n_step, batch_size = config.sac.n_step, config.sac.batch_size
 
     def update(
-        policy: PolicyState, key: jax.Array, vae_params: Any = None, replay_state: ReplayState | None = None
+        policy: PolicyState, key: jax.Array, replay_state: ReplayState | None = None
     ) -> tuple[PolicyState, dict]:
         key_sample, key_sac = jax.random.split(key)
         replay_state = policy.replay if replay_state is None else replay_state
@@ -206,9 +207,6 @@ def make_policy_update(
                 after = after + weights.rnd * intrinsic_after
         if later is not None:
             reward = reward + discounted_sum(after, later["valid"], config.sac.discount)
-        if vae_params is not None:
-            latent = {k: vae.encode_observation(networks.vae, vae_params, batch[k]) for k in ("obs", "next_obs")}
-            batch = {**batch, **latent}
         sac_state, sac_metrics = updates.sac(policy.sac, batch, reward, key_sac)
         metrics.update(sac_metrics, **{"reward/total": jnp.mean(reward), "replay/nonfinite": any_nonfinite(batch)})
         new_policy = policy.replace(

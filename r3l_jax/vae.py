@@ -218,12 +218,6 @@ def encode(networks: VAENetworks, params: Params, pixels: jax.Array) -> jax.Arra
     return networks.vae.apply(params, pixels, method=VAE.encode)[0]
 
 
-def encode_observation(networks: VAENetworks, params: Params, obs: dict, image_key: str = "pixels") -> dict:
-    """The observation with its image replaced by 'latent' (matches `config.latent_obs_spec`)."""
-    latent = jax.lax.stop_gradient(encode(networks, params, obs[image_key]))
-    return {"latent": latent, **{k: v for k, v in obs.items() if k != image_key}}
-
-
 def pretrain(
     networks: VAENetworks,
     config: Config,

@@ -105,6 +105,19 @@ def test_config_mismatch_names_every_key(tmp_path):
     assert "hidden" not in message and "seed" not in message
 
 
+def test_a_removed_setting_in_a_checkpoint_is_dropped_whatever_it_held(tmp_path):
+    """A key this version removed (an unread setting) may stand in a stored config; an added one may be absent."""
+    ckpt.save(tmp_path, 5, make_state(), CONFIG)
+    current = {"sac": {"hidden": [512, 512]}, "seed": 0, "new": "x"}
+    with pytest.raises(ckpt.CheckpointMismatch, match="sac.batch_size: checkpoint 256, this run <absent>"):
+        ckpt.restore(tmp_path, make_state(), current, added={"new": "x"})
+    restored, _ = ckpt.restore(tmp_path, make_state(), current, added={"new": "x"}, removed=("sac.batch_size",))
+    assert bitwise_equal(restored, make_state())
+    assert ckpt.config_differences(CONFIG, current, removed=("sac.batch_size",)) == [
+        'new: checkpoint <absent>, this run "x"'
+    ]
+
+
 def test_shape_mismatch_is_checkpoint_error(tmp_path):
     ckpt.save(tmp_path, 5, make_state(), CONFIG)
     wrong = make_state().replace(bits=jnp.zeros(4, jnp.uint32))

@@ -15,7 +15,6 @@ import pytest
 import envs
 from envs import dclaw, free_object, scripted
 from envs.scene import FAST, build_model
-from envs.wrappers import Episodic
 
 TASK_NAMES = list(envs.TASKS)
 OBJECT_STATE_SIZE = {"valve": 1, "beads": 4, "free_object": 3}
@@ -293,20 +292,6 @@ def test_step_compiles_once():
     for i in range(3):
         state = step(state, jnp.full(9, 0.1 * i))
     assert len(traces) == 1
-
-
-def test_episodic_wrapper_resets_every_period():
-    env = Episodic(envs.load("free_object", physics="c", image_size=None), period=5)
-    actions = jnp.asarray(scripted.finger_sweep(12))
-    _, trajectory = jax.jit(lambda s: rollout(env, s, actions))(env.reset(jax.random.key(0)))
-    after = jax.jit(lambda s: rollout(env, s, actions)[0])(env.reset(jax.random.key(0)))
-    done = np.asarray(trajectory.info["episode_done"])
-    assert done.tolist() == [False] * 5 + [True] + [False] * 4 + [True] + [False]  # after 0..11 steps
-    assert after.info["episode_done"] == np.False_
-    xy = np.asarray(trajectory.physics.qpos[:, dclaw.NUM_JOINTS : dclaw.NUM_JOINTS + 2])
-    assert np.all(np.abs(xy) <= free_object.START_RANGE + 0.02)
-    claw_after_reset = np.asarray(trajectory.physics.qpos[5, : dclaw.NUM_JOINTS])
-    np.testing.assert_allclose(claw_after_reset, dclaw.RESET_POSE, atol=1e-6)
 
 
 def test_unknown_task_lists_the_valid_ones():

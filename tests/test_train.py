@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from experiments import evaluate, train
-from experiments.profiles import ADDED_FIELDS
+from experiments.profiles import ADDED_FIELDS, REMOVED_FIELDS
 from r3l_jax import checkpoint, provenance
 
 ARGS = [
@@ -143,10 +143,13 @@ def provenance_of(run_dir: Path) -> list[dict]:
 def forget_later_fields(run_dir: Path) -> None:
     """Make `run_dir` look written before `iteration.overlap_physics`, the `ADDED_FIELDS` and the
     provenance existed, those fields that hold their old value (a run with another value cannot
-    predate its key)."""
+    predate its key), and while the `REMOVED_FIELDS` still existed, with values no profile had."""
     for path in [run_dir / train.CONFIG_FILE, *(run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG_FILE}")]:
         stored = json.loads(path.read_text())
         stored.pop(train.PROVENANCE, None)
+        for dotted in REMOVED_FIELDS:
+            *parents, name = dotted.split(".")
+            functools.reduce(dict.__getitem__, parents, stored)[name] = 77
         for dotted in ("iteration.overlap_physics", *ADDED_FIELDS):
             *parents, name = dotted.split(".")
             group = functools.reduce(dict.__getitem__, parents, stored)

@@ -82,18 +82,18 @@ def test_save_restore_gives_identical_actions(built, tmp_path):
 
 
 def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
-    """R3L's forward update: VICE logit + RND bonus as reward, SAC on the frozen VAE's latents."""
-    config = dataclasses.replace(
-        CONFIG, sac=dataclasses.replace(CONFIG.sac, obs=latent_obs_spec(CONFIG.vae.latent_dim))
-    )
+    """R3L's forward update: VICE logit + RND bonus as reward, SAC on the frozen VAE's latents,
+    stored in the replay at collection as the iteration stores them."""
+    latent_dim = CONFIG.vae.latent_dim
+    config = dataclasses.replace(CONFIG, sac=dataclasses.replace(CONFIG.sac, obs=latent_obs_spec(latent_dim)))
     networks = ts.make_networks(config, with_vae=True)
-    one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs))
+    one_step = jax.tree.map(lambda x: x[0], example_observation(config.obs)) | {"latent": jnp.zeros(latent_dim)}
     replay = make_replay(one_step, {"action": jnp.zeros(9)}, capacity=10, segment_length=5, num_envs=2)
     vae_state = vae.init(networks.vae, jax.random.key(1))
     state = ts.make_train_state(networks, config, replay, jax.random.key(0), vae_state=vae_state)
-    forward = with_one_turn(state.forward, replay)
+    forward = with_one_turn(state.forward, replay, lambda pixels: vae.encode(networks.vae, vae_state.params, pixels))
     update = jax.jit(ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0)))
-    new_forward, metrics = update(forward, jax.random.key(3), state.vae.params)
+    new_forward, metrics = update(forward, jax.random.key(3))
     for name in ("reward/extrinsic", "reward/rnd", "rnd/loss", "sac/critic_loss", "replay/nonfinite"):
         assert name in metrics and bool(jnp.isfinite(metrics[name]))
     assert new_forward.rnd_reward_scale.scale != forward.rnd_reward_scale.scale
@@ -105,10 +105,13 @@ def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
     )
 
 
-def with_one_turn(policy: ts.PolicyState, replay) -> ts.PolicyState:
-    """`policy` with one turn of 5 steps of random pixels, in each of 2 envs, in its replay."""
+def with_one_turn(policy: ts.PolicyState, replay, encode=None) -> ts.PolicyState:
+    """`policy` with one turn of 5 steps of random pixels, in each of 2 envs, in its replay; with
+    `encode`, their latents too."""
     pixels = jax.random.randint(jax.random.key(2), (6, 2, 16, 16, 3), 0, 256).astype(jnp.uint8)
     observations = {"pixels": pixels, "claw_qpos": jnp.ones((6, 2, 9)), "last_action": jnp.zeros((6, 2, 9))}
+    if encode is not None:
+        observations["latent"] = encode(pixels)
     return policy.replace(replay=replay.add(policy.replay, observations, {"action": jnp.zeros((5, 2, 9))}))
 
 

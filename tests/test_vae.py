@@ -10,7 +10,7 @@ import pytest
 
 from experiments.synthetic_images import clock_hand_images
 from r3l_jax import vae
-from r3l_jax.config import VAE_ENCODER_HEADS, Config, latent_obs_spec, pixel_obs_spec, tiny
+from r3l_jax.config import VAE_ENCODER_HEADS, Config, pixel_obs_spec, tiny
 
 CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
 JIT_OR_NOT = pytest.mark.parametrize("transform", [lambda f: f, jax.jit], ids=["eager", "jit"])
@@ -65,9 +65,7 @@ def test_pretraining_lowers_the_loss_and_encoding_is_frozen():
     assert not history["vae/nonfinite"].any()
     first = vae.encode(networks, trained.params, images[:4])
     np.testing.assert_array_equal(first, vae.encode(networks, trained.params, images[:4]))
-    obs = {"pixels": images[:4], "claw_qpos": jnp.zeros((4, 9)), "last_action": jnp.zeros((4, 9))}
-    latent_obs = vae.encode_observation(networks, trained.params, obs)
-    assert set(latent_obs) == set(latent_obs_spec(4).keys) and latent_obs["latent"].shape == (4, 4)
+    assert first.shape == (4, 4)
 
 
 def test_linear_probe_r2():
