@@ -6,6 +6,7 @@ import subprocess
 import sys
 from importlib import metadata
 
+import chex
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -281,17 +282,16 @@ def test_engines_agree_on_scripted_actions():
 
 def test_step_compiles_once():
     env = envs.load("valve", physics="c", image_size=16, supersample=1)
-    traces = []
+    chex.clear_trace_counter()  # it counts by source: a rerun in this process would count again
 
-    def counted_step(state, action):
-        traces.append(1)
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(state, action):
         return env.step(state, action)
 
-    step = jax.jit(counted_step)
     state = env.reset(jax.random.key(0))
     for i in range(3):
         state = step(state, jnp.full(9, 0.1 * i))
-    assert len(traces) == 1
 
 
 def test_unknown_task_lists_the_valid_ones():
