@@ -39,6 +39,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import scipy.stats
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
@@ -64,6 +65,7 @@ SMOOTHING_WINDOW = 10
 # Fig. 5's training curve is thinned to at most this many points: a paper-length run has ~20 000 cycles.
 MAX_CURVE_POINTS = 400
 CONFIDENCE = 0.95
+BOOTSTRAP_BATCH_VALUES = 2**22
 
 TASK_ORDER = ("beads", "valve", "free_object")  # Fig. 7's panels, left to right
 TASK_TITLES = {"beads": "bead manipulation", "valve": "valve rotation", "free_object": "free object repositioning"}
@@ -123,22 +125,21 @@ def bootstrap_ci(values, confidence: float = CONFIDENCE, resamples: int = 10_000
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     mean = values.mean(axis=0)
-    seeds = values.shape[0]
-    if seeds == 1:
+    if values.shape[0] == 1:  # scipy refuses a sample of one
         return mean, mean.copy(), mean.copy()
-    rng = np.random.default_rng(0 if rng is None else rng)
-    # A resample as the count of each seed in it: every resampled mean is then one weighted sum, and
-    # memory is [resamples, T] instead of [resamples, seeds, T].
-    weights = rng.multinomial(seeds, np.full(seeds, 1 / seeds), size=resamples) / seeds
-    columns = values.reshape(seeds, -1)
-    tail = (1 - confidence) / 2
-    bounds = np.empty((2, columns.shape[1]))
-    chunk = 256
-    for start in range(0, columns.shape[1], chunk):
-        resampled_means = weights @ columns[:, start : start + chunk]
-        bounds[:, start : start + chunk] = np.quantile(resampled_means, [tail, 1 - tail], axis=0)
-    low, high = bounds.reshape((2,) + values.shape[1:])
-    return mean, low, high
+    interval = scipy.stats.bootstrap(
+        (values,),
+        np.mean,
+        n_resamples=resamples,
+        # Resamples in batches of about 4 M values, [T, batch, seeds], whatever the curve's length.
+        batch=max(1, BOOTSTRAP_BATCH_VALUES // values.size),
+        vectorized=True,
+        axis=0,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(0 if rng is None else rng),
+    ).confidence_interval
+    return mean, interval.low, interval.high
 
 
 def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:

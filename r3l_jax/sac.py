@@ -115,11 +115,6 @@ def soft_q_target(
     return reward + discount * (jnp.min(next_q, axis=0) - alpha * next_log_prob)
 
 
-def polyak(target: Params, online: Params, tau: float) -> Params:
-    """target <- (1 - tau) target + tau online."""
-    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
-
-
 def concat_batches(a: Observation, b: Observation) -> dict[str, jax.Array]:
     return {k: jnp.concatenate([a[k], b[k]], axis=0) for k in a}
 
@@ -195,7 +190,8 @@ def make_update(networks: SACNetworks, config: Config) -> Callable[..., tuple[SA
         new_state = SACState(
             actor_params=actor_params,
             critic_params=critic_params,
-            target_critic_params=polyak(state.target_critic_params, critic_params, tau),
+            # Polyak averaging: target <- tau online + (1 - tau) target.
+            target_critic_params=optax.incremental_update(critic_params, state.target_critic_params, tau),
             log_alpha=log_alpha,
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,

@@ -27,7 +27,6 @@ from flax import struct
 from r3l_jax.config import Config, ConvSpec
 from r3l_jax.gradients import any_nonfinite, gradient_step
 from r3l_jax.networks import ConvTrunk, conv3x3, depth_to_space, pixels_to_signed_unit
-from r3l_jax.vice import sigmoid_cross_entropy
 
 Params = Any
 
@@ -171,7 +170,7 @@ def reconstruction_nll(logits: jax.Array, pixels: jax.Array, likelihood: str, ga
     """-log p(x|z) summed over pixels; x = pixels / 255 in [0, 1]."""
     target = pixels.astype(jnp.float32) / 255.0
     if likelihood == "bernoulli":
-        nll = sigmoid_cross_entropy(logits, target)
+        nll = optax.sigmoid_binary_cross_entropy(logits, target)
     else:
         std = gaussian_std
         nll = 0.5 * jnp.square((jax.nn.sigmoid(logits) - target) / std) + jnp.log(std) + 0.5 * jnp.log(2 * jnp.pi)

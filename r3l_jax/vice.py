@@ -109,11 +109,6 @@ def batch_size(inputs: Observation) -> int:
     return next(iter(inputs.values())).shape[0]
 
 
-def sigmoid_cross_entropy(logits: jax.Array, labels: jax.Array) -> jax.Array:
-    """-[y log sigmoid(l) + (1 - y) log(1 - sigmoid(l))], per element, for soft labels y in [0, 1]."""
-    return jax.nn.softplus(logits) - labels * logits
-
-
 def mixup(inputs: Observation, labels: jax.Array, key: jax.Array, mode: str) -> tuple[dict, jax.Array]:
     """x~ = lam x_i + (1 - lam) x_j, y~ likewise, lam ~ U(0, 1) = Beta(1, 1) per sample, j a permutation.
 
@@ -149,7 +144,7 @@ def make_losses(networks: VICENetworks, config: Config) -> Callable[..., tuple[j
         labels = jnp.concatenate([jnp.ones(batch_size(goal_inputs)), jnp.zeros(batch_size(negative_inputs))])
         mixed_inputs, mixed_labels = mixup(inputs, labels, key, mode)
         logits = networks.classifier.apply(params, mixed_inputs)
-        return jnp.mean(sigmoid_cross_entropy(logits, mixed_labels)), ()
+        return jnp.mean(optax.sigmoid_binary_cross_entropy(logits, mixed_labels)), ()
 
     return loss
 

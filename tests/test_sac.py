@@ -48,11 +48,6 @@ def test_soft_q_target_by_hand():
     np.testing.assert_allclose(got, [3.25])
 
 
-def test_polyak():
-    got = sac.polyak({"w": jnp.array(1.0)}, {"w": jnp.array(3.0)}, 0.25)
-    np.testing.assert_allclose(got["w"], 1.5)
-
-
 @JIT_OR_NOT
 def test_critic_and_actor_losses_match_hand_computation(setup, transform):
     networks, state = setup

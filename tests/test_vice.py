@@ -32,13 +32,6 @@ def classifier_batch(config, key, n):
     return {"pixels": images(key, n)}
 
 
-def test_sigmoid_cross_entropy_by_hand():
-    # logit 0: log 2 whatever the label; logit 2, label 1: log(1 + e^-2); label 0.25 soft.
-    got = vice.sigmoid_cross_entropy(jnp.array([0.0, 2.0, 2.0]), jnp.array([0.3, 1.0, 0.25]))
-    expected = [np.log(2), np.log1p(np.exp(-2)), 0.25 * np.log1p(np.exp(-2)) + 0.75 * np.log1p(np.exp(2))]
-    np.testing.assert_allclose(got, expected, rtol=1e-6)
-
-
 def test_mixup_modes():
     x, v = images(jax.random.key(0), 6), jax.random.normal(jax.random.key(2), (6, 5))
     labels = jnp.array([1.0, 1, 1, 0, 0, 0])
