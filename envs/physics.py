@@ -51,11 +51,11 @@ class Physics(NamedTuple):
 
 ENGINES = ("mjx", "c", "auto")
 
-# Smallest batch at which `auto` picks MJX over the C engine on all host threads. From
-# `python -m benchmarks.env_throughput` on an H200 with 16 host threads: up to 4096 envs the C
-# engine won on the valve (43k vs 35k control steps/s at 4096) and the free object (19k vs 4k), and
-# lost only on beads (33k vs 41k), so MJX is picked only beyond the measured range. On a CPU the C
-# engine wins at every batch size, so `auto` never picks MJX there.
+# Smallest batch at which `auto` picks MJX over the C engine on all host threads. Up to 4096 envs,
+# the largest batch `python -m benchmarks.env_throughput` measured on a GPU host, the C engine won
+# on two of the three tasks (benchmarks/results/decisions_without_raw_output.md), so MJX is picked
+# only beyond the measured range. On a CPU the C engine wins at every batch size
+# (benchmarks/results/env_throughput_cpu_2core.json), so `auto` never picks MJX there.
 MJX_CROSSOVER_BATCH = {"gpu": 8192}
 
 

@@ -138,7 +138,8 @@ def _visible_geoms(mj_model: mujoco.MjModel) -> list[_Geoms]:
 
 # Vectors are tuples of 2 or 3 broadcastable arrays (structure of arrays), never arrays with a
 # trailing axis of 3: every vector operation is then elementwise, and XLA fuses a whole
-# ray-geom test into one loop instead of a chain of tiny reductions (5x faster on CPU).
+# ray-geom test into one loop instead of a chain of tiny reductions, much faster on XLA:CPU
+# (benchmarks/results/decisions_without_raw_output.md).
 Vec = tuple
 
 
@@ -329,7 +330,8 @@ def _nearest_hits(groups: list[_Geoms], scene: _Scene, directions: np.ndarray, o
         ]
     )
     nearest = jnp.argmin(distances, axis=0)
-    if jax.default_backend() == "cpu":  # XLA:CPU: reading the minimum back is 3x faster than a min
+    # XLA:CPU reads the minimum back faster than it takes a second min (see `Vec`'s measurements).
+    if jax.default_backend() == "cpu":
         return jnp.take_along_axis(distances, nearest[None], axis=0)[0], nearest
     return jnp.min(distances, axis=0), nearest  # GPU: fused with the argmin into one pass
 
@@ -351,7 +353,7 @@ def _shade(groups: list[_Geoms], scene: _Scene, directions, distance, nearest, c
             for g in groups
         ]
     )
-    # jnp.take, not indexing: XLA:CPU runs the batched gather that vmap makes of it 6x faster.
+    # jnp.take, not indexing: XLA:CPU runs the batched gather that vmap makes of it faster (see `Vec`).
     posed, fixed = (jnp.take(table, nearest, axis=0, mode="clip") for table in (posed, jnp.asarray(fixed)))
     rotation, camera, local_light = posed[:, :9].reshape(-1, 3, 3), posed[:, 9:12].T, posed[:, 12:].T
     size, rgb, geom_type = fixed[:, :3], fixed[:, 3:6], fixed[:, 6]

@@ -9,19 +9,22 @@ Profiles:
 - `cpu`: for a 2-core CPU. Sizes changed from `paper`: 16x16 images instead of 32x32 (a quarter
   of the render and conv work; the valve's angle, the beads and the object's pose stay legible,
   see `envs.show`), conv trunks of 16 filters instead of 64, MLPs of 128 units instead of 512 (the
-  SAC MLPs, not the convs, were the largest cost on 2 cores: 16 ms per seed-update at 256 units),
+  SAC MLPs, not the convs, were the largest cost on 2 cores:
+  benchmarks/results/decisions_without_raw_output.md),
   a SAC batch of 128 (RND's predictor trains on the same batch) and a VICE batch of 64, a 100 K
   replay, a VAE of 32 filters pretrained for 2,000 steps on 2,000 images.
   Three options beyond the paper, applied to every method alike, make it learn (measured on the
   valve, R3L, 3 seeds: `experiments/results/valve_options_cpu_2core/`): the VICE classifier and
-  RND read the frozen VAE's latent (`reward_obs="latent"`: no convolution in any update, 1.80x
-  the env steps/s at 3 seeds, `benchmarks/results/train_throughput_latent_cpu_2core.txt`; methods
-  without a VAE keep pixels), and 3-step returns with LayerNorm critics (0.43 against 1.44 rad at
-  90 K env steps without them).
-  Budgets: the valve's 150 K env steps per seed are where R3L is within 15 degrees from 7.3, 8.0
-  and 7.7 of the 8 starts at its last three evaluations (130, 140 and 150 K) in the same results.
-  The beads' 15 K and the free object's 30 K are still the budgets cut to a time (the valve's five
-  methods with 10 seeds in 79 minutes, before the options), at which no method learns.
+  RND read the frozen VAE's latent (`reward_obs="latent"`: no convolution in any update, so a
+  cycle runs faster, `benchmarks/results/train_throughput_latent_cpu_2core.txt`; methods without
+  a VAE keep pixels), and 3-step returns with LayerNorm critics (without them R3L is far from the
+  goal at 90 K env steps).
+  Budgets: the valve's 150 K env steps per seed are where R3L meets the valve claim (within 15
+  degrees from at least 7 of the 8 starts, on average over seeds) at each of its last three
+  evaluations, in the same results.
+  The beads' 15 K and the free object's 30 K are still the budgets cut to the time that the
+  valve's sweep of five methods and 10 seeds took before the options
+  (`experiments/results/valve_cpu_2core/`), at which no method learns.
 - `smoke`: toy sizes that run in seconds, for tests; never for results.
 """
 

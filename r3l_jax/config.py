@@ -19,29 +19,24 @@ from typing import Literal, get_args
 # generic engine) and runs every deeper conv as a lax conv: under vmap a grouped conv, which cuDNN
 # runs as an implicit GEMM, with no window array written and read back; 'mixed_vjp' is the same
 # forward with the kernel gradient taken as one matmul of windows (lax's own is a batch-grouped
-# conv, the slow part of 'lax' learners under vmap). Both are measured against 'patches' by
-# `python -m benchmarks.update_throughput --conv-impls patches mixed mixed_vjp`. On a 2-core XLA:CPU
-# (--quick --seeds 2) the task policy's update ran at 1.4x and 1.5x 'patches' for one seed, 0.50x
-# and 0.66x for two vmapped seeds (benchmarks/results/update_throughput_mixed_cpu_2core.json);
-# on a GPU they are not measured yet. Why try them there: in one H100 profile of the lax VICE reward
-# (10 seeds), the two deeper layers took 116 us as implicit GEMMs and the pixel layer 499 us in the
-# generic engine (benchmarks/results/update_throughput_vice_reward_lax_h100.txt).
+# conv, the slow part of 'lax' learners under vmap). `python -m benchmarks.update_throughput
+# --conv-impls patches mixed mixed_vjp` measures them against 'patches': on a 2-core CPU they lose
+# once seeds are vmapped (benchmarks/results/update_throughput_mixed_cpu_2core.json); on a GPU,
+# where an H100 profile of the lax VICE reward spends most of its time on the pixel layer in the
+# generic engine (benchmarks/results/update_throughput_vice_reward_lax_h100.txt), they are not
+# measured yet.
 ConvImpl = Literal["lax", "patches", "patches_conv", "mixed", "mixed_vjp"]
-# 'patches' is the default. One SAC update (batch 256, 32x32, filters 64) on a shared 2-core XLA:CPU:
-# 0.7x to 1.4x 'lax' for one seed (about 1x in most runs), 1.8x to 2.9x for two vmapped seeds, 40x
-# inside a rolled lax.scan; 'patches_conv' 0.2x (it takes the windows with a depthwise identity conv,
-# a grouped conv itself, slow on XLA:CPU). A conv summed over its nine kernel taps (one matmul each,
-# no window array) was tried and dropped: 0.5x to 0.65x 'patches' on that CPU, and on one H100 the
-# task policy's 10-seed update ran at 0.52x (benchmarks/results/update_throughput_taps_h100.txt).
-# Nor does 'lax' pay for the forward-only VICE reward on one H100: 1.04x 'patches' at 10 seeds, 0.64x
-# at one (benchmarks/results/update_throughput_vice_reward_lax_h100.txt). There the largest kernel
-# of 'patches' builds the classifier's second-layer windows, [256, 8, 8, 576] per seed.
+# 'patches' is the default: with seeds vmapped, and inside a rolled lax.scan, it beat 'lax' and
+# 'patches_conv' on a 2-core CPU (whose grouped convs are slow: 'patches_conv' takes its windows
+# with a depthwise identity conv, a grouped conv itself), and a conv summed over its nine kernel
+# taps lost to it there and on one H100, where 'lax' does not pay for the forward-only VICE reward
+# either (benchmarks/results/decisions_without_raw_output.md). There the largest kernel of
+# 'patches' builds the classifier's second-layer windows, [256, 8, 8, 576] per seed.
 DEFAULT_CONV_IMPL: ConvImpl = "patches"
 # What the convs multiply: 'float32', or 'bfloat16' windows and kernels with float32 accumulation
 # (parameters, biases, everything after the conv trunks and all optimizer state stay float32).
-# float32 is the default: on one H100 at 10 vmapped seeds bfloat16 made the task policy's update
-# 1.08x and the whole cycle 1.02x faster (benchmarks/results/*_bf16_h100.*), too little to trade
-# precision for; on a 2-core CPU it is no faster.
+# float32 is the default: bfloat16 gained too little speed on one H100 to trade precision for, and
+# none on a 2-core CPU (benchmarks/results/decisions_without_raw_output.md).
 ConvDtype = Literal["float32", "bfloat16"]
 CONV_DTYPES: tuple[ConvDtype, ...] = get_args(ConvDtype)
 CONV_IMPLS: tuple[ConvImpl, ...] = get_args(ConvImpl)
@@ -198,7 +193,8 @@ class VAEConfig:
     deconv_filters: tuple[int, ...] = (64, 64, 32)
     # 'transpose': 3x3 stride-2 transposed convs, as the authors'. 'subpixel': a 3x3 conv to 4x the
     # channels, then depth-to-space (Shi et al. 2016); it can represent every 3x3 stride-2
-    # transposed conv, and its gradient ran 16x faster on a 2-core XLA:CPU (3.6 s vs 0.22 s).
+    # transposed conv, and its gradient is much faster on XLA:CPU
+    # (benchmarks/results/decisions_without_raw_output.md).
     upsampling: Literal["transpose", "subpixel"] = "transpose"
     # 'flatten': the conv map flattened into the dense layer to (mean, log-variance), as the authors'.
     # 'keypoints': convs after the first at stride 1, then each channel's soft-argmax position

@@ -20,12 +20,12 @@ reset); `handover_finger_reset` moves only the claw back to its reset pose befor
 Metrics are the means over the cycle's steps, returned once per call.
 
 How the program is cut: the whole cycle is one jitted program (a `lax.scan` of H steps per turn)
-on every backend. With `lax.conv` kernels, XLA:CPU ran convolution gradients inside a rolled loop
-15-36x slower than as separate programs; with the patch convolutions (`Config.conv_impl`, the
-default) that is gone, and on a 2-core CPU the one program ran 2.2x the per-step loop (r3l, valve,
-paper sizes, one seed: 6.5 against 3.0 env steps/s, benchmarks/train_throughput.py). The per-step
-cut stays as `program="step"`: the same pure functions compiled one env step at a time and driven
-from Python, the structure of the authors' loop, which the benchmark measures against.
+on every backend. XLA:CPU runs `lax.conv` gradients inside a rolled loop far slower than as
+separate programs; the patch convolutions (`Config.conv_impl`, the default) have no such cost, so
+the one program outruns the per-step loop on a CPU too (`python -m benchmarks.train_throughput`;
+benchmarks/results/decisions_without_raw_output.md). The per-step cut stays as `program="step"`:
+the same pure functions compiled one env step at a time and driven from Python, the structure of
+the authors' loop, which the benchmark measures against.
 
 Deviations from the authors' code (kept as options where they change results): one replay D
 shared by both policies, as Algorithm 1 says (`shared_replay=False`: one pool per policy, VICE
