@@ -220,11 +220,18 @@ def run_provenance(from_env_step: int) -> dict:
     return provenance.provenance() | {"from_env_step": from_env_step, "started": started}
 
 
+def write_config(run_dir: Path, wanted: dict, history: list[dict]) -> None:
+    """The run's config.json: its config and its provenance records, if any (process 0 writes it)."""
+    if sharding.is_writer():
+        replace_file(run_dir / CONFIG_FILE, json.dumps(wanted | ({PROVENANCE: history} if history else {}), indent=2))
+
+
 def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> list[dict]:
-    """Check `run_dir` against the run `wanted` and write its config.json; the run's provenance
-    records, one for each process that started or resumed it, this one's last."""
+    """Check `run_dir` against the run `wanted` and write its config.json, with the provenance
+    records stored there (none for a new run), which it returns: the record of this process is
+    added once the run has been restored, so a resume refused later leaves the file as it was."""
     stored_path = run_dir / CONFIG_FILE
-    history, done = [], None
+    history = []
     if holds_files(run_dir):
         if not resume:
             raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
@@ -249,12 +256,10 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
         damage = None if done is None else log_problem(run_dir, range(0, done + 1, per_cycle))
         if damage:
             raise RunError(f"{damage} (checkpoint {done} needs a record of every cycle up to it); nothing was changed")
-    history = [*history, run_provenance(0 if done is None else done)]
     sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
     if sharding.is_writer():
         run_dir.mkdir(parents=True, exist_ok=True)
-        # A resumed run's schedule replaces the old one.
-        replace_file(stored_path, json.dumps(wanted | {PROVENANCE: history}, indent=2))
+    write_config(run_dir, wanted, history)  # a resumed run's schedule replaces the old one
     return history
 
 
@@ -508,6 +513,8 @@ def train_in_held_dir(
         uses_vae = config.iteration.method_spec.encoder == "vae"
         vae_state = pretrained_vae(run_dir, config, iteration) if uses_vae else None
         states, start = iteration.init(seed_keys(config, seeds, mesh), stacked(vae_state, seeds, mesh)), 0
+    history = [*history, run_provenance(start)]
+    write_config(run_dir, wanted, history)
 
     eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
     eval_key = evaluation_key(config)
