@@ -5,7 +5,8 @@
     python -m experiments.train --out runs/x --resume        # the same, with the rest read from its config.json
     python -m experiments.train ... --goal-images photos/    # your own goal photos for VICE
 
-The run directory holds `config.json` (the resolved config), the cached goal examples and VAE
+The run directory holds `config.json` (the resolved config, and under `provenance` the commit and
+library versions of each process that started or resumed the run), the cached goal examples and VAE
 images, `metrics.jsonl` / `metrics.csv` (TensorBoard events too with the `tensorboard` extra),
 `checkpoints/<env step>/` and, when the run is complete, `summary.json`. While a process trains in
 it, `.lock` holds that process's pid, and another is refused. Ctrl-C or SIGTERM stops a run after
@@ -44,18 +45,22 @@ from experiments.profiles import (
     ADDED_FIELDS,
     EVALUATIONS_PER_RUN,
     PROFILES,
+    REMOVED_FIELDS,
     RESUMABLE_CHANGES,
     RunConfig,
     evaluation_interval,
     make_run_config,
 )
-from r3l_jax import checkpoint, counters, methods, sharding, vae
+from r3l_jax import checkpoint, counters, methods, provenance, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS
 from r3l_jax.run_log import MetricsWriter, Progress, log_problem, named_in_errors, replace_file, show_messages
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
+# The key of config.json and summary.json that lists which code made the run: not a setting, so
+# a resume neither compares it nor reads it (a run started at one commit may go on at another).
+PROVENANCE = "provenance"
 LOCK_FILE = ".lock"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -201,8 +206,32 @@ def run_dict(config: RunConfig, seeds: int) -> dict:
     return {"seeds": seeds, **checkpoint.config_to_dict(config)}
 
 
-def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> None:
+def split_provenance(stored: dict) -> tuple[dict, list]:
+    """A stored config.json as (the run's config, its provenance records); a run written before
+    runs recorded their provenance has none."""
+    config = dict(stored)
+    history = config.pop(PROVENANCE, [])
+    return config, history if isinstance(history, list) else [history]
+
+
+def run_provenance(from_env_step: int) -> dict:
+    """The provenance record of this process, which trains the run on from `from_env_step`."""
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    return provenance.provenance() | {"from_env_step": from_env_step, "started": started}
+
+
+def write_config(run_dir: Path, wanted: dict, history: list[dict]) -> None:
+    """The run's config.json: its config and its provenance records, if any (process 0 writes it)."""
+    if sharding.is_writer():
+        replace_file(run_dir / CONFIG_FILE, json.dumps(wanted | ({PROVENANCE: history} if history else {}), indent=2))
+
+
+def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> list[dict]:
+    """Check `run_dir` against the run `wanted` and write its config.json, with the provenance
+    records stored there (none for a new run), which it returns: the record of this process is
+    added once the run has been restored, so a resume refused later leaves the file as it was."""
     stored_path = run_dir / CONFIG_FILE
+    history = []
     if holds_files(run_dir):
         if not resume:
             raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose another --out")
@@ -212,7 +241,12 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
             stored = json.loads(stored_path.read_text())
         except json.JSONDecodeError as error:
             raise RunError(f"{stored_path} is unreadable: {error}") from error
-        differences = checkpoint.config_differences(stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS)
+        if not isinstance(stored, dict):
+            raise RunError(f"{stored_path} does not hold a run's config")
+        stored, history = split_provenance(stored)
+        differences = checkpoint.config_differences(
+            stored, wanted, ignore=RESUMABLE_CHANGES, added=ADDED_FIELDS, removed=REMOVED_FIELDS
+        )
         if differences:
             raise RunError(f"{run_dir} was started with another config: " + "; ".join(differences))
         done = checkpoint.latest_step(run_dir)
@@ -225,7 +259,8 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
     sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
     if sharding.is_writer():
         run_dir.mkdir(parents=True, exist_ok=True)
-        replace_file(stored_path, json.dumps(wanted, indent=2))  # a resumed run's schedule replaces the old one
+    write_config(run_dir, wanted, history)  # a resumed run's schedule replaces the old one
+    return history
 
 
 def cache_problem(path: Path, task: str, image_size: int, count: int) -> str | None:
@@ -420,6 +455,7 @@ def restored_states(
             step=step,
             ignore=RESUMABLE_CHANGES,
             added=ADDED_FIELDS,
+            removed=REMOVED_FIELDS,
         )
     except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError, FileNotFoundError) as error:
         raise RunError(str(error)) from error
@@ -467,7 +503,7 @@ def train_in_held_dir(
     mesh = sharding.seed_mesh(seeds)
     iteration = it.make_iteration(config.iteration, seeds, mesh=mesh)
     per_cycle = iteration.env_steps_per_cycle
-    prepare_run_dir(run_dir, wanted, resume, per_cycle)
+    history = prepare_run_dir(run_dir, wanted, resume, per_cycle)
     restored = checkpoint.latest_step(run_dir) if resume else None
     goals = sharding.replicate(goal_examples(run_dir, config, photos, resumed=restored is not None), mesh)
     evaluate = it.make_evaluate(iteration, seeds)
@@ -477,6 +513,8 @@ def train_in_held_dir(
         uses_vae = config.iteration.method_spec.encoder == "vae"
         vae_state = pretrained_vae(run_dir, config, iteration) if uses_vae else None
         states, start = iteration.init(seed_keys(config, seeds, mesh), stacked(vae_state, seeds, mesh)), 0
+    history = [*history, run_provenance(start)]
+    write_config(run_dir, wanted, history)
 
     eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
     eval_key = evaluation_key(config)
@@ -532,6 +570,7 @@ def train_in_held_dir(
         "env_steps": final_env_steps,
         "eval_measure": np.asarray(last_eval["eval/measure"]).tolist(),
         "eval_success": np.asarray(last_eval["eval/success"]).tolist(),
+        PROVENANCE: history,
     }
     if sharding.is_writer():
         with named_in_errors(run_dir / "videos"):
@@ -647,7 +686,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
     """The config and seed count in a run directory's config.json; a key added since it was
-    written reads as `ADDED_FIELDS` says, any other absent key as its default."""
+    written reads as `ADDED_FIELDS` says, any other absent key as its default, and a key of
+    `REMOVED_FIELDS` is dropped."""
     path = run_dir / CONFIG_FILE
     try:
         stored = json.loads(path.read_text())
@@ -659,11 +699,15 @@ def stored_run(run_dir: Path) -> tuple[RunConfig, int]:
         raise RunError(f"{path} is unreadable: {error}") from error
     if not isinstance(stored, dict) or not isinstance(stored.get("seeds"), int):
         raise RunError(f"{path} does not hold a run's config (no seed count)")
+    stored, _ = split_provenance(stored)
     seeds = stored.pop("seeds")
     try:
         for dotted, value in ADDED_FIELDS.items():
             *parents, name = dotted.split(".")
             functools.reduce(lambda group, key: group.setdefault(key, {}), parents, stored).setdefault(name, value)
+        for dotted in REMOVED_FIELDS:
+            *parents, name = dotted.split(".")
+            functools.reduce(lambda group, key: group.get(key, {}), parents, stored).pop(name, None)
         return overrides.from_json(RunConfig, stored, "config"), seeds
     except (TypeError, AttributeError, ValueError) as error:
         raise RunError(f"{path} does not hold a run config this version can read: {error}") from error
