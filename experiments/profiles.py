@@ -127,3 +127,20 @@ def make_run_config(profile: str, task: str, method: str, **iteration_overrides)
         {"vae_images": 20_000, "vae_steps": 20_000} if profile == "paper" else {"vae_images": 2_000, "vae_steps": 2_000}
     )
     return RunConfig(iteration, env_steps=steps, eval_every=evaluation_interval(steps), checkpoint_every=100, **vae)
+
+
+# Env steps/s per seed of R3L on the valve (one program per cycle) by profile and seeds per device, as
+# measured: `cpu` on a 2-core CPU with nothing else running, benchmarks/results/train_throughput_seeds_cpu_2core.txt;
+# `paper` on one H100, benchmarks/results/train_throughput_tiles_h100.txt. Other methods and tasks differ.
+MEASURED_RATES = {"cpu": {3: 75.8, 10: 35.2}, "paper": {1: 857.9, 10: 231.0}}
+
+
+def estimated_rate(profile: str, seeds_per_device: int) -> float | None:
+    """Env steps/s per seed from `MEASURED_RATES` (None for a profile with none): the time of an env
+    step, across the seeds a device holds, taken as linear in their number through the two measured
+    points, as a vmapped batch costs a fixed part plus a part per seed."""
+    if profile not in MEASURED_RATES:
+        return None
+    (s0, r0), (s1, r1) = sorted(MEASURED_RATES[profile].items())
+    per_seed = (1 / r1 - 1 / r0) / (s1 - s0)
+    return 1 / (1 / r0 + per_seed * (seeds_per_device - s0))

@@ -23,6 +23,7 @@ import argparse
 import json
 import shlex
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,8 +33,8 @@ import jax
 
 import envs
 from experiments import figures, train
-from experiments.profiles import PROFILES
-from r3l_jax import methods, sharding
+from experiments.profiles import PROFILES, RunConfig, estimated_rate
+from r3l_jax import checkpoint, methods, sharding
 from r3l_jax.run_log import named_in_errors, replace_file, show_messages
 
 SWEEP_FILE = "sweep.json"
@@ -101,10 +102,10 @@ def check_reset_state_layout(out: Path, runs: list[PlannedRun]) -> None:
             )
 
 
-def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
+def check_sweep_record(out: Path, record: dict, resume: bool) -> None:
+    """RunError unless `out` is new, or holds this sweep and `resume` is given; reads only."""
     path = out / SWEEP_FILE
-    new = not path.exists()
-    if not new:
+    if path.exists():
         stored = json.loads(path.read_text())
         if stored != record:
             changed = sorted(k for k in set(stored) | set(record) if stored.get(k) != record.get(k))
@@ -113,10 +114,15 @@ def check_sweep_dir(out: Path, record: dict, resume: bool) -> None:
             raise train.RunError(f"{out} already holds this sweep; pass --resume to continue it")
     elif train.holds_files(out):
         raise train.RunError(f"{out} is not empty and holds no {SWEEP_FILE}: not a sweep directory")
+
+
+def write_sweep_record(out: Path, record: dict) -> None:
+    """`out/sweep.json`, where it is not yet, once every process has checked the directory."""
+    new = not (out / SWEEP_FILE).exists()
     sharding.barrier("sweep directory checked")  # so every process has looked before process 0 writes
     if new and sharding.is_writer():
         out.mkdir(parents=True, exist_ok=True)
-        replace_file(path, json.dumps(record, indent=2))
+        replace_file(out / SWEEP_FILE, json.dumps(record, indent=2))
 
 
 def finished_summary(run_dir: Path, env_steps: int) -> dict | None:
@@ -144,14 +150,25 @@ def run_arguments(args: argparse.Namespace, profile: str, run: PlannedRun, run_d
     return argv + [word for setting in args.set for word in ("--set", setting)]
 
 
-def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
-    """Every run of the sweep, then its figures; `stop` as `train.train` takes it."""
+class Plan(NamedTuple):
+    """A sweep checked as its run checks it before writing anything."""
+
+    out: Path
+    profile: str
+    runs: list[PlannedRun]
+    configs: list[RunConfig]
+    record: dict  # what sweep.json holds
+
+
+def make_plan(args: argparse.Namespace) -> Plan:
+    """The sweep of `args`, every run's config built and the directory checked: a bad argument or a
+    directory holding something else raises here, as the run would, and nothing is written."""
     out = Path(args.out)
     train.check_directory(out)
     profile = train.resolve_profile(args.profile)
     pairs = planned_runs(args.tasks, args.methods, args.figures)
     runs = runs_per_reset_state(pairs)
-    configs = [  # every run's config first, so that a bad --set writes nothing
+    configs = [
         train.config_from_args(train.parse_args(run_arguments(args, profile, run, run_directory(out, run))))
         for run in runs
     ]
@@ -160,11 +177,84 @@ def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
     record = {"seeds": args.seeds, "profile": profile, "runs": [list(r) for r in pairs], "seed": args.seed}
     if args.set:  # absent otherwise, so that sweeps made before --set existed still resume
         record["set"] = args.set
+    check_reset_state_layout(out, runs)
+    check_sweep_record(out, record, args.resume)
+    return Plan(out, profile, runs, configs, record)
+
+
+def profile_reason(asked: str) -> str:
+    """Why the sweep runs the profile it does."""
+    if asked != "auto":
+        return "--profile"
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return "auto: no accelerator is visible"
+    return f"auto: an accelerator is visible, {jax.device_count()} x {device.device_kind}"
+
+
+def steps_left(run_dir: Path, env_steps: int) -> int:
+    """The env steps per seed a run has still to make: all of them, or those after its last checkpoint."""
+    if finished_summary(run_dir, env_steps) is not None:
+        return 0
+    return env_steps - (checkpoint.latest_step(run_dir) or 0)
+
+
+def duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes:02d} min" if hours else f"{max(minutes, 1)} min"
+
+
+def plan_text(plan: Plan, args: argparse.Namespace) -> str:
+    """The runs the sweep makes, each one's budget and estimated training time, and where the figures go."""
+    processes = jax.process_count()
+    devices = sharding.devices_per_process(args.seeds, jax.local_device_count(), processes) * processes
+    rate = estimated_rate(plan.profile, args.seeds // devices)
+    lines = [
+        f"plan: {len(plan.runs)} runs of {args.seeds} seeds each (a run's seeds train together, "
+        f"{args.seeds // devices} on each of {devices} device(s)), into {plan.out}/",
+        f"  profile: {plan.profile} ({profile_reason(args.profile)})",
+    ]
+    width = max(len(run_name(run)) for run in plan.runs)
+    number_width = len(str(len(plan.runs)))
+    total = 0.0
+    for index, (run, config) in enumerate(zip(plan.runs, plan.configs)):
+        left = steps_left(run_directory(plan.out, run), config.env_steps)
+        budget = f"{config.env_steps:>9,} env steps per seed"
+        if left == 0:
+            budget += ", done already"
+        elif left < config.env_steps:
+            budget += f", {left:,} left"
+        estimate = "" if rate is None or left == 0 else f", ~{duration(left / rate)}"
+        number = f"[{index + 1:>{number_width}}/{len(plan.runs)}]"
+        lines.append(f"  {number} {run_name(run):<{width}}  {budget}{estimate}")
+        total += left
+    if rate is None:
+        lines.append(f"  wall clock: no estimate (the {plan.profile} profile has no measured rate)")
+    else:
+        estimate = (
+            f"wall clock: ~{duration(total / rate)} of training, an estimate from the {plan.profile} profile's "
+            f"measured rate of R3L on the valve at {args.seeds // devices} seeds a device ({rate:.1f} env steps/s "
+            "per seed); "
+            "other methods and machines run at other rates, and goal examples, VAE pretraining, compiles and "
+            "evaluations add to it"
+        )
+        lines.append(textwrap.fill(estimate, 100, initial_indent="  ", subsequent_indent="    "))
+    lines.append(f"  figures: {plan.out / figures.DEFAULT_OUT}/ and {plan.out / figures.REPORT_FILE}")
+    return "\n".join(lines)
+
+
+def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
+    """Every run of the sweep, then its figures; `stop` as `train.train` takes it. Its plan first."""
+    plan = make_plan(args)
+    print(plan_text(plan, args), flush=True)
+    runs, out, profile = plan.runs, plan.out, plan.profile
     with train.held(out):
-        check_reset_state_layout(out, runs)
-        check_sweep_dir(out, record, args.resume)
+        check_reset_state_layout(out, runs)  # again, now that no other process can change it
+        check_sweep_record(out, plan.record, args.resume)
+        write_sweep_record(out, plan.record)
         summaries, start = [], time.perf_counter()
-        for index, (run, config) in enumerate(zip(runs, configs)):
+        for index, (run, config) in enumerate(zip(runs, plan.configs)):
             run_dir = run_directory(out, run)
             finished = finished_summary(run_dir, config.env_steps)
             if finished is not None:
@@ -199,6 +289,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", default="runs/sweep")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--env-steps", type=int, help="env steps per seed of every run (default: the profile's)")
+    parser.add_argument("--plan", action="store_true", help="print the runs, their budgets and an estimate, and exit")
     train.add_common_arguments(parser)
     parser.set_defaults(seed=0)
     args = parser.parse_args(argv)
@@ -226,6 +317,9 @@ def main(argv=None) -> int:
     sharding.initialize_distributed()
     print(f"devices: {jax.devices()}", flush=True)
     try:
+        if args.plan:
+            print(plan_text(make_plan(args), args))
+            return 0
         with train.stop_signals() as stop:
             run_sweep(args, stop)
     except train.Interrupted as interrupt:

@@ -36,6 +36,7 @@ def args(out, *extra, seeds=2, settings=("goal_examples=6",)):
 def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, capsys):
     out = tmp_path / "sweep"
     assert sweep.main(args(out)) == 0
+    assert "plan: 2 runs of 2 seeds each" in capsys.readouterr().out  # the plan comes first
     for method in METHODS:
         for name in ("config.json", "metrics.jsonl", "metrics.csv", "summary.json", "checkpoints"):
             assert (out / "valve" / method / name).exists(), (method, name)
@@ -48,6 +49,10 @@ def test_smoke_sweep_writes_every_output_and_resumes_without_redoing(tmp_path, c
     capsys.readouterr()
 
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+    files = sorted(out.rglob("*"))
+    assert sweep.main(args(out, "--resume", "--plan", "--env-steps", "30")) == 0
+    assert capsys.readouterr().out.count("30 env steps per seed, 10 left") == 2
+    assert sorted(out.rglob("*")) == files
     assert sweep.main(args(out, "--resume")) == 0
     assert capsys.readouterr().out.count("done already") == 2
     assert stamps == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
@@ -110,3 +115,28 @@ def test_a_sweep_sets_no_reset_state(capsys):
     with pytest.raises(SystemExit):
         sweep.parse_args(["--set", "iteration.reset_goal=1"])
     assert "a sweep runs a reset controller toward every reset state of its task" in capsys.readouterr().err
+
+
+def test_the_plan_names_every_run_its_budget_and_estimate_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["--seeds", "3", "--tasks", "valve", "--methods", "r3l", "vice", "--profile", "cpu", "--plan"]
+    assert sweep.main([*argv, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "plan: 2 runs of 3 seeds each" in text and "profile: cpu (--profile)" in text
+    # 150 K env steps at the recorded 75.8 env steps/s per seed of 3 seeds on a 2-core CPU.
+    (r3l,) = [line for line in text.splitlines() if "valve r3l" in line]
+    assert r3l.endswith(" 150,000 env steps per seed, ~33 min")
+    assert "wall clock: ~1 h 06 min of training, an estimate" in text
+    assert f"figures: {out}/figures/ and {out}/summary.md" in text
+    assert "no estimate" in sweep.plan_text(sweep.make_plan(sweep.parse_args(args(out))), sweep.parse_args(args(out)))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_plan_with_bad_arguments_fails_as_the_run_does_and_writes_nothing(tmp_path, capsys):
+    argv = args(tmp_path / "sweep", settings=("iteration.turn_lenght=5",))
+    assert sweep.main([*argv, "--plan"]) == 1
+    planned = capsys.readouterr()
+    assert sweep.main(argv) == 1
+    run = capsys.readouterr()
+    assert planned.err == run.err and planned.err.startswith("error: ") and len(planned.err.splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
