@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from PIL import Image, UnidentifiedImageError
+from tqdm import tqdm
 
 import envs
 from envs import beads, dclaw
@@ -107,24 +108,46 @@ def _goal_or_default(task: Task, goal: np.ndarray | None) -> np.ndarray:
 
 HOLD_STEPS = 4  # each random claw command is held this many control steps
 DECISIONS = 25  # commands per rollout
+# Decisions of every rollout per call of the rollouts' program: a bar moves between calls, and the
+# calls run the same scan steps on the same batch as one call of all 25 would.
+DECISIONS_PER_CALL = 5
 
 
-def _random_claw_rollouts(env: Env):
-    """`rollouts(key, starts)`: from each start, DECISIONS random claw commands held HOLD_STEPS
-    steps each (the authors' way of varying the fingers); the state after every command,
-    (starts, DECISIONS, ...). Jitted once: later calls with as many starts compile nothing."""
+def _random_claw_rollouts(env: Env, decisions_per_call: int = DECISIONS_PER_CALL):
+    """`rollouts(key, starts, done=None)`: from each start, DECISIONS random claw commands held
+    HOLD_STEPS steps each (the authors' way of varying the fingers); the state after every command,
+    (starts, DECISIONS, ...). It calls `done(states)` with the number of states made after each call
+    of `decisions_per_call` decisions. Jitted once: later calls with as many starts compile nothing."""
 
-    def rollout(key, start):
+    def first(key, start):
         key_reset, key_actions = jax.random.split(key)
         commands = jax.random.uniform(key_actions, (DECISIONS, env.action_size), minval=-1, maxval=1)
+        return env.reset_to(key_reset, start), commands
 
-        def decide(state, command):
-            state = jax.lax.fori_loop(0, HOLD_STEPS, lambda _, s: env.step(s, command), state)
-            return state, state
+    def decide(state, command):
+        state = jax.lax.fori_loop(0, HOLD_STEPS, lambda _, s: env.step(s, command), state)
+        return state, state
 
-        return jax.lax.scan(decide, env.reset_to(key_reset, start), commands)[1]
+    begin = jax.jit(lambda key, starts: jax.vmap(first)(jax.random.split(key, starts.shape[0]), starts))
+    go_on = jax.jit(jax.vmap(lambda state, commands: jax.lax.scan(decide, state, commands)))
 
-    return jax.jit(lambda key, starts: jax.vmap(rollout)(jax.random.split(key, starts.shape[0]), starts))
+    def rollouts(key, starts, done=lambda states: None):
+        state, commands = begin(key, starts)
+        parts = []
+        for decision in range(0, DECISIONS, decisions_per_call):
+            state, states = go_on(state, commands[:, decision : decision + decisions_per_call])
+            parts.append(states)
+            done(starts.shape[0] * min(decisions_per_call, DECISIONS - decision))
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
+
+    return rollouts
+
+
+def _bar(total: int, desc: str, unit: str, progress: bool) -> tqdm:
+    """A bar of `total` units; with `progress` shown where stderr is a terminal (tqdm's `disable=None`),
+    so that a log file gets no redrawn lines."""
+    disable = None if progress else True
+    return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, mininterval=1.0, disable=disable)
 
 
 def _flatten(states: State, chosen: np.ndarray) -> State:
@@ -132,12 +155,20 @@ def _flatten(states: State, chosen: np.ndarray) -> State:
     return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[chosen], states)
 
 
-def goal_states(env: Env, key: jax.Array, n: int, goal: np.ndarray | None = None, max_rollouts: int = 4096) -> State:
+def goal_states(
+    env: Env,
+    key: jax.Array,
+    n: int,
+    goal: np.ndarray | None = None,
+    max_rollouts: int = 4096,
+    progress: bool = False,
+) -> State:
     """`n` states of success toward `goal` (an object state; default the task's goal), collected
     as the authors collected goal examples: the object started near the goal (valve +-0.05 rad,
     free object +-1 cm and +-0.05 rad, beads +-1 cm), the claw driven by random held commands,
     and every state kept whose object is still within the authors' goal thresholds of `goal` and
-    passes the task's success test toward it. The states' own metrics measure toward the task's goal."""
+    passes the task's success test toward it. The states' own metrics measure toward the task's goal.
+    `progress`: a bar of the examples kept."""
     goal = _goal_or_default(env.task, goal)
     jitter = {"valve": 0.05, "beads": 0.01, "free_object": np.array([0.01, 0.01, 0.05])}[env.name]
     measure = jax.jit(jax.vmap(lambda qpos: env.task.measures_toward(qpos[dclaw.NUM_JOINTS :], goal)))
@@ -146,35 +177,39 @@ def goal_states(env: Env, key: jax.Array, n: int, goal: np.ndarray | None = None
     # Batches of one size, so the rollout compiles once however many it takes.
     kept, kept_count = [], 0
     batches = max(1, max_rollouts // rollouts)
-    for _ in range(batches):
-        key, key_starts, key_rollouts, key_pick = jax.random.split(key, 4)
-        noise = jax.random.uniform(key_starts, (rollouts, env.task.object_state_size), minval=-1, maxval=1)
-        states = run(key_rollouts, goal + noise * jitter)
-        measures = measure(states.physics.qpos.reshape(-1, states.physics.qpos.shape[-1]))
-        keep = np.flatnonzero(np.asarray(_near_goal(env.task, measures, goal) & measures["success"]))
-        kept.append(_flatten(states, keep))
-        kept_count += keep.size
-        if kept_count >= n:
-            chosen = np.asarray(jax.random.choice(key_pick, kept_count, (n,), replace=False))
-            return jax.tree.map(operator.itemgetter(chosen), jax.tree.map(lambda *xs: jnp.concatenate(xs), *kept))
+    with _bar(n, f"{env.name} goal examples", "example", progress) as bar:
+        for _ in range(batches):
+            key, key_starts, key_rollouts, key_pick = jax.random.split(key, 4)
+            noise = jax.random.uniform(key_starts, (rollouts, env.task.object_state_size), minval=-1, maxval=1)
+            states = run(key_rollouts, goal + noise * jitter)
+            measures = measure(states.physics.qpos.reshape(-1, states.physics.qpos.shape[-1]))
+            keep = np.flatnonzero(np.asarray(_near_goal(env.task, measures, goal) & measures["success"]))
+            kept.append(_flatten(states, keep))
+            kept_count += keep.size
+            bar.update(min(kept_count, n) - bar.n)
+            if kept_count >= n:
+                chosen = np.asarray(jax.random.choice(key_pick, kept_count, (n,), replace=False))
+                return jax.tree.map(operator.itemgetter(chosen), jax.tree.map(lambda *xs: jnp.concatenate(xs), *kept))
     raise RuntimeError(
         f"{env.name}: only {kept_count} examples near goal {goal.tolist()} in {batches * rollouts * DECISIONS} states"
     )
 
 
-def random_states(env: Env, key: jax.Array, n: int, per_rollout: int = 1) -> State:
+def random_states(env: Env, key: jax.Array, n: int, per_rollout: int = 1, progress: bool = False) -> State:
     """`n` random states: the object drawn from the task's start distribution, the fingers moved
     by random held commands, and the states after `per_rollout` distinct decisions of each rollout
     kept, chosen at random. Every choice of `per_rollout` gives each state the same distribution;
     more per rollout costs fewer physics steps per state but keeps fewer independent starts.
     `DECISIONS` keeps every state of each rollout, as the authors kept every step of their
-    25-step random trajectories for the VAE (facts section 4.5)."""
+    25-step random trajectories for the VAE (facts section 4.5). `progress`: a bar of the states
+    simulated."""
     if not 1 <= per_rollout <= DECISIONS:
         raise ValueError(f"per_rollout must be in [1, {DECISIONS}], got {per_rollout}")
     rollouts = -(-n // per_rollout)
     key_starts, key_rollouts, key_pick = jax.random.split(key, 3)
     starts = jax.vmap(env.task.sample_start)(jax.random.split(key_starts, rollouts))
-    states = _random_claw_rollouts(env)(key_rollouts, starts)
+    with _bar(rollouts * DECISIONS, f"{env.name} random states", "state", progress) as bar:
+        states = _random_claw_rollouts(env)(key_rollouts, starts, bar.update)
     pick = jax.vmap(lambda k: jax.random.permutation(k, DECISIONS)[:per_rollout])(jax.random.split(key_pick, rollouts))
     chosen = np.arange(rollouts)[:, None] * DECISIONS + np.asarray(pick)
     return _flatten(states, chosen.reshape(-1)[:n])
@@ -196,22 +231,22 @@ def _envs(task: str, overrides: dict) -> tuple[Env, Env]:
 
 
 def make_goal_examples(
-    task: str, key: jax.Array, n: int = 200, goal: np.ndarray | None = None, **env_overrides
+    task: str, key: jax.Array, n: int = 200, goal: np.ndarray | None = None, progress: bool = False, **env_overrides
 ) -> dict[str, np.ndarray]:
     """`n` observations of success toward `goal` (default the task's goal; see `goal_states`) as
-    numpy arrays with n rows."""
+    numpy arrays with n rows; `progress` shows a bar of the examples kept."""
     env, pixel_env = _envs(task, env_overrides)
-    return observation_batch(goal_states(env, key, n, goal), pixel_env)
+    return observation_batch(goal_states(env, key, n, goal, progress=progress), pixel_env)
 
 
 def make_random_state_images(
-    task: str, key: jax.Array, n: int, per_rollout: int = DECISIONS, **env_overrides
+    task: str, key: jax.Array, n: int, per_rollout: int = DECISIONS, progress: bool = False, **env_overrides
 ) -> dict[str, np.ndarray]:
     """`n` observations of random states (see `random_states`; by default every state of each
     rollout, as the authors made theirs), for VAE pretraining; the last entries of `state_obs`
-    (the object's features) label them for probes."""
+    (the object's features) label them for probes. `progress` shows a bar of the states simulated."""
     env, pixel_env = _envs(task, env_overrides)
-    return observation_batch(random_states(env, key, n, per_rollout), pixel_env)
+    return observation_batch(random_states(env, key, n, per_rollout, progress), pixel_env)
 
 
 def save_examples(path: str | Path, examples: dict[str, np.ndarray]) -> Path:

@@ -222,7 +222,7 @@ def plan_text(plan: Plan, args: argparse.Namespace) -> str:
         left = steps_left(run_directory(plan.out, run), config.env_steps)
         budget = f"{config.env_steps:>9,} env steps per seed"
         if left == 0:
-            budget += ", done already"
+            budget += ", finished"
         elif left < config.env_steps:
             budget += f", {left:,} left"
         estimate = "" if rate is None or left == 0 else f", ~{duration(left / rate)}"
