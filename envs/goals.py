@@ -144,8 +144,9 @@ def _random_claw_rollouts(env: Env, decisions_per_call: int = DECISIONS_PER_CALL
 
 
 def _bar(total: int, desc: str, unit: str, progress: bool) -> tqdm:
-    """A bar of `total` units; with `progress` shown where stderr is a terminal (tqdm's `disable=None`),
-    so that a log file gets no redrawn lines."""
+    """A bar of `total` units, as `r3l_jax.run_log.bar` draws them (the envs import nothing of the
+    learning system): with `progress`, shown where stderr is a terminal (tqdm's `disable=None`), so
+    that a log file gets none of its redrawn lines."""
     disable = None if progress else True
     return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, mininterval=1.0, disable=disable)
 

@@ -22,12 +22,12 @@ import numpy as np
 from experiments import train
 from r3l_jax import checkpoint, sharding
 from r3l_jax import iteration as it
-from r3l_jax.run_log import show_messages
+from r3l_jax.run_log import show_messages, timed
 
 EVALUATIONS_DIR = "evaluations"
 
 
-def evaluate_checkpoint(run_dir: Path, step: int | None, videos: int) -> dict:
+def evaluate_checkpoint(run_dir: Path, step: int | None, videos: int, progress: bool = False) -> dict:
     config, seeds = train.stored_run(run_dir)
     steps = checkpoint.complete_steps(run_dir)
     if not steps:
@@ -44,7 +44,9 @@ def evaluate_checkpoint(run_dir: Path, step: int | None, videos: int) -> dict:
     iteration = it.make_iteration(config.iteration, seeds)
     states, step = train.restored_states(run_dir, iteration, config, seeds, step)
     key = jax.random.fold_in(train.evaluation_key(config), step)
-    measures = sharding.to_host(it.make_evaluate(iteration, seeds)(states, key))
+    show = progress and sharding.is_writer()
+    with timed(f"compiling and running the evaluation ({seeds} seeds x {len(iteration.env.eval_starts)} starts)", show):
+        measures = sharding.to_host(it.make_evaluate(iteration, seeds)(states, key))
     record = {
         "task": config.iteration.task,
         "method": config.iteration.method,
@@ -55,7 +57,7 @@ def evaluate_checkpoint(run_dir: Path, step: int | None, videos: int) -> dict:
     if sharding.is_writer():
         record_path.parent.mkdir(exist_ok=True)
         record_path.write_text(json.dumps(record, indent=2))
-        record["videos"] = [str(p) for p in train.write_videos(video_dir, iteration, states, videos, key)]
+        record["videos"] = [str(p) for p in train.write_videos(video_dir, iteration, states, videos, key, show)]
     return record
 
 
@@ -64,6 +66,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("run_dir", help="a run directory of experiments.train")
     parser.add_argument("--step", type=int, help="the checkpoint's env step (default: the newest)")
     parser.add_argument("--videos", type=int, default=3, help="GIFs of seed 0 from the first N evaluation starts")
+    parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.videos < 0:
         parser.error(f"--videos must be >= 0, got {args.videos}")
@@ -75,7 +78,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     sharding.initialize_distributed()
     try:
-        record = evaluate_checkpoint(Path(args.run_dir), args.step, args.videos)
+        record = evaluate_checkpoint(Path(args.run_dir), args.step, args.videos, not args.no_progress)
     except (train.RunError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -46,7 +46,7 @@ from matplotlib.ticker import EngFormatter
 
 import envs
 from r3l_jax import methods
-from r3l_jax.run_log import JSONL, read_metrics
+from r3l_jax.run_log import JSONL, bar, read_metrics, timed
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
@@ -281,8 +281,9 @@ def check_reset_states(runs: list[Run]) -> None:
             )
 
 
-def load_sweep(sweep_dir) -> list[Run]:
-    """Every run of the sweep, all read before anything is drawn; FiguresError names what is wrong."""
+def load_sweep(sweep_dir, progress: bool = False) -> list[Run]:
+    """Every run of the sweep, all read before anything is drawn (`progress`: with a bar of them);
+    FiguresError names what is wrong."""
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
         raise FiguresError(f"{sweep_dir}: {'not a directory' if sweep_dir.exists() else 'no such directory'}")
@@ -291,7 +292,11 @@ def load_sweep(sweep_dir) -> list[Run]:
         raise FiguresError(
             f"{sweep_dir} holds no run directories (<task>/<method>/ with {CONFIG_FILE} or {JSONL}): not a sweep"
         )
-    runs = [load_run(d, reset_goal) for d, reset_goal in run_dirs]
+    runs = []
+    with bar(len(run_dirs), "figures: runs read", "run", progress) as reading:
+        for run_dir, reset_goal in run_dirs:
+            runs.append(load_run(run_dir, reset_goal))
+            reading.update()
     check_reset_states(runs)
     return runs
 
@@ -886,14 +891,15 @@ def render(runs: list[Run], sweep_dir: Path, out: Path, prefix: str, preferred: 
     return names, report_markdown(sweep_dir, runs, fig7_files, finals, fig4, fig5, prefix)
 
 
-def write_figures(sweep_dir, out_dir=None, fig5_method: str = "vice") -> list[Path]:
+def write_figures(sweep_dir, out_dir=None, fig5_method: str = "vice", progress: bool = False) -> list[Path]:
     """Draw the sweep's figures and tables; the paths written, summary.md last.
 
     Default: into `sweep_dir/figures/`, with `sweep_dir/summary.md`; with `out_dir`, all into it.
-    Raises FiguresError, before writing anything, when the sweep cannot be read.
+    Raises FiguresError, before writing anything, when the sweep cannot be read. `progress`: a bar
+    of the runs read, then a line with the time the drawing took.
     """
     sweep_dir = Path(sweep_dir)
-    runs = load_sweep(sweep_dir)
+    runs = load_sweep(sweep_dir, progress)
     out = Path(out_dir) if out_dir is not None else sweep_dir / DEFAULT_OUT
     report = (out if out_dir is not None else sweep_dir) / REPORT_FILE
     if out.exists() and not out.is_dir():
@@ -902,7 +908,8 @@ def write_figures(sweep_dir, out_dir=None, fig5_method: str = "vice") -> list[Pa
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
     try:
         prefix = os.path.relpath(out, report.parent).replace(os.sep, "/") + "/"
-        names, text = render(runs, sweep_dir, staging, "" if prefix == "./" else prefix, fig5_method)
+        with timed("figures: drawing", progress):
+            names, text = render(runs, sweep_dir, staging, "" if prefix == "./" else prefix, fig5_method)
         (staging / REPORT_FILE).write_text(text)
         out.mkdir(exist_ok=True)
         written = []
@@ -921,13 +928,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("sweep_dir", help="a sweep directory: <task>/<method>/ run directories")
     parser.add_argument("--out", help=f"where figures go (default: SWEEP_DIR/{DEFAULT_OUT}/)")
     parser.add_argument("--fig5-method", default="vice", help="the method of Fig. 5 (default: vice)")
+    parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        written = write_figures(args.sweep_dir, args.out, args.fig5_method)
+        written = write_figures(args.sweep_dir, args.out, args.fig5_method, not args.no_progress)
     except (FiguresError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

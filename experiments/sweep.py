@@ -272,7 +272,7 @@ def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
             print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)
         if sharding.is_writer():
             with named_in_errors(out / figures.DEFAULT_OUT):
-                written = figures.write_figures(out)
+                written = figures.write_figures(out, progress=not args.no_progress)
             print(f"figures: {', '.join(str(p) for p in written)}")
     return summaries
 

@@ -52,7 +52,17 @@ from experiments.profiles import (
 from r3l_jax import checkpoint, counters, methods, sharding, vae
 from r3l_jax import iteration as it
 from r3l_jax.config import CONV_DTYPES, VAE_ENCODER_HEADS
-from r3l_jax.run_log import MetricsWriter, Progress, log_problem, named_in_errors, replace_file, show_messages
+from r3l_jax.run_log import (
+    MetricsWriter,
+    Progress,
+    bar,
+    log_problem,
+    named_in_errors,
+    replace_file,
+    show_messages,
+    shown,
+    timed_first_call,
+)
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
@@ -270,8 +280,11 @@ def goal_photos(config: RunConfig, goal_images: str | None) -> np.ndarray | None
     return goal_data.load_goal_images(goal_images, c.image_size)
 
 
-def goal_examples(run_dir: Path, config: RunConfig, photos: np.ndarray | None, resumed: bool) -> it.GoalExamples:
-    """Success examples for each classifier the method trains, cached in the run directory."""
+def goal_examples(
+    run_dir: Path, config: RunConfig, photos: np.ndarray | None, resumed: bool, progress: bool
+) -> it.GoalExamples:
+    """Success examples for each classifier the method trains, cached in the run directory; `progress`
+    shows a bar of each batch made."""
     c = config.iteration
     method = c.method_spec
     overrides = {
@@ -288,7 +301,9 @@ def goal_examples(run_dir: Path, config: RunConfig, photos: np.ndarray | None, r
             return {"pixels": jnp.asarray(photos)}
         made = cached(
             run_dir / f"{name}.npz",
-            lambda: goal_data.make_goal_examples(c.task, key, config.goal_examples, goal=goal, **overrides),
+            lambda: goal_data.make_goal_examples(
+                c.task, key, config.goal_examples, goal=goal, progress=progress, **overrides
+            ),
             config,
             config.goal_examples,
             trained_on=resumed,
@@ -301,7 +316,7 @@ def goal_examples(run_dir: Path, config: RunConfig, photos: np.ndarray | None, r
     )
 
 
-def random_state_images(run_dir: Path, config: RunConfig) -> dict[str, np.ndarray]:
+def random_state_images(run_dir: Path, config: RunConfig, progress: bool) -> dict[str, np.ndarray]:
     """The observations of random states the VAE pretrains on, cached in the run directory."""
     c = config.iteration
     return cached(
@@ -311,6 +326,7 @@ def random_state_images(run_dir: Path, config: RunConfig) -> dict[str, np.ndarra
             jax.random.key(config.seed + 2_000_003),
             config.vae_images,
             image_size=c.image_size,
+            progress=progress,
             contacts=c.contacts,
         ),
         config,
@@ -319,13 +335,19 @@ def random_state_images(run_dir: Path, config: RunConfig) -> dict[str, np.ndarra
     )
 
 
-def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) -> vae.VAEState:
+def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration, progress: bool) -> vae.VAEState:
     """The frozen VAE every seed shares: trained on random-state images cached in the run directory."""
-    images = random_state_images(run_dir, config)
+    images = random_state_images(run_dir, config, progress)
     key_init, key_train = jax.random.split(jax.random.key(config.seed + 3_000_017))
     state = vae.init(iteration.networks.vae, key_init)
     state, history = vae.pretrain(
-        iteration.networks.vae, iteration.learner, state, jnp.asarray(images["pixels"]), key_train, config.vae_steps
+        iteration.networks.vae,
+        iteration.learner,
+        state,
+        jnp.asarray(images["pixels"]),
+        key_train,
+        config.vae_steps,
+        progress,
     )
     loss = history["vae/loss"]
     if not np.all(np.isfinite(loss)):
@@ -337,18 +359,27 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration) ->
 VIDEO_SIZE = 64
 
 
-def write_videos(folder: Path, iteration: it.Iteration, states: it.RunState, count: int, key: jax.Array) -> list[Path]:
+def write_videos(
+    folder: Path, iteration: it.Iteration, states: it.RunState, count: int, key: jax.Array, progress: bool = False
+) -> list[Path]:
     """GIFs of seed 0's task policy from the first `count` evaluation starts, rendered at 64x64
-    from the task's camera (whatever the policy observed), one control step per frame."""
+    from the task's camera (whatever the policy observed), one control step per frame; `progress`
+    shows a bar of the GIFs."""
     starts = tuple(range(min(count, len(iteration.env.eval_starts))))
     if not starts:
         return []
     first_seed = sharding.first_local_seed(states.train)  # seed 0 on process 0, the one writing
-    qpos = it.make_evaluation_trajectories(iteration, starts)(first_seed, key)
     viewer = envs.load(iteration.config.task, physics="c", image_size=VIDEO_SIZE)
-    frames = np.asarray(jax.jit(jax.vmap(jax.vmap(viewer.render)))(qpos))  # [H + 1, starts, S, S, 3]
+    render = jax.jit(jax.vmap(viewer.render))  # one start's frames a call, so the bar moves per GIF
     folder.mkdir(parents=True, exist_ok=True)
-    return [write_video(frames[:, i], folder / f"eval_start_{start}.gif", scale=2) for i, start in enumerate(starts)]
+    written = []
+    with bar(len(starts), "videos", "GIF", progress) as gifs:
+        qpos = it.make_evaluation_trajectories(iteration, starts)(first_seed, key)  # [H + 1, starts, nq]
+        for i, start in enumerate(starts):
+            frames = np.asarray(render(qpos[:, i]))
+            written.append(write_video(frames, folder / f"eval_start_{start}.gif", scale=2))
+            gifs.update()
+    return written
 
 
 def nonfinite_learner(metrics: dict) -> str | None:
@@ -469,13 +500,18 @@ def train_in_held_dir(
     per_cycle = iteration.env_steps_per_cycle
     prepare_run_dir(run_dir, wanted, resume, per_cycle)
     restored = checkpoint.latest_step(run_dir) if resume else None
-    goals = sharding.replicate(goal_examples(run_dir, config, photos, resumed=restored is not None), mesh)
-    evaluate = it.make_evaluate(iteration, seeds)
+    show = progress and sharding.is_writer()  # process 0 alone draws
+    goals = sharding.replicate(goal_examples(run_dir, config, photos, restored is not None, show), mesh)
+    starts = len(iteration.env.eval_starts)
+    evaluate = timed_first_call(
+        it.make_evaluate(iteration, seeds), f"compiling the evaluation ({seeds} seeds x {starts} starts)", show
+    )
+    run_cycle = timed_first_call(iteration.cycle, f"compiling the training cycle ({seeds} seeds)", show)
     if restored is not None:
         states, start = restored_states(run_dir, iteration, config, seeds, restored)
     else:
         uses_vae = config.iteration.method_spec.encoder == "vae"
-        vae_state = pretrained_vae(run_dir, config, iteration) if uses_vae else None
+        vae_state = pretrained_vae(run_dir, config, iteration, show) if uses_vae else None
         states, start = iteration.init(seed_keys(config, seeds, mesh), stacked(vae_state, seeds, mesh)), 0
 
     eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
@@ -489,7 +525,7 @@ def train_in_held_dir(
 
     with (
         metrics_writer(run_dir, resume, restored) as writer,
-        Progress(total_cycles * per_cycle, initial=start, disable=not progress or not sharding.is_writer()) as bar,
+        Progress(total_cycles * per_cycle, initial=start, disable=shown(show)) as steps_bar,
     ):
         if start == 0:
             last_eval = evaluation(0)
@@ -499,7 +535,7 @@ def train_in_held_dir(
             raise Interrupted(signum, f"{run_dir} stopped {where}")
         wall = time.perf_counter()
         for cycle in range(cycles_done, total_cycles):
-            states, metrics = iteration.cycle(states, goals)
+            states, metrics = run_cycle(states, goals)
             metrics = sharding.to_host(metrics)
             env_steps = (cycle + 1) * per_cycle
             broken = nonfinite_learner(metrics)
@@ -518,7 +554,7 @@ def train_in_held_dir(
             signum = stop_asked(stop)
             if (cycle + 1) % config.checkpoint_every == 0 or last_cycle or signum:
                 checkpoint.save(run_dir, env_steps, states, wanted)
-            bar.update(per_cycle, eval=f"{np.mean(last_eval['eval/measure']):.3f}" if last_eval else "-")
+            steps_bar.update(per_cycle, eval=f"{np.mean(last_eval['eval/measure']):.3f}" if last_eval else "-")
             if signum and not last_cycle:
                 raise Interrupted(signum, f"{run_dir} stopped at env step {env_steps}, its checkpoint written")
 
@@ -535,7 +571,7 @@ def train_in_held_dir(
     }
     if sharding.is_writer():
         with named_in_errors(run_dir / "videos"):
-            write_videos(run_dir / "videos", iteration, states, videos, eval_key)
+            write_videos(run_dir / "videos", iteration, states, videos, eval_key, show)
         replace_file(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
     return summary
 

@@ -20,7 +20,8 @@ import logging
 import math
 import os
 import sys
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import jax
@@ -267,13 +268,53 @@ def _close(file, path: Path) -> None:
         file.close()
 
 
+def shown(show: bool) -> bool | None:
+    """tqdm's `disable` for a bar wanted when `show`: None, with which tqdm draws the bar only where its
+    stream is a terminal, so that a log file gets none of its redrawn lines."""
+    return None if show else True
+
+
+def bar(total: int, desc: str, unit: str, show: bool) -> tqdm:
+    """A bar of a stage with a count (`shown`)."""
+    return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, mininterval=1.0, disable=shown(show))
+
+
+@contextlib.contextmanager
+def timed(what: str, show: bool):
+    """For a stage with no count to show (a first compile): a line saying `what` is under way, then
+    one with how long it took. Lines, not a bar, so they stay in a log too; through `tqdm.write`, so
+    that a bar on the terminal stays whole."""
+    if show:
+        tqdm.write(f"{what} ...", file=sys.stderr)
+    start = time.perf_counter()
+    yield
+    if show:
+        tqdm.write(f"{what}: {time.perf_counter() - start:.1f} s", file=sys.stderr)
+
+
+def timed_first_call(fn: Callable, what: str, show: bool) -> Callable:
+    """`fn`, its first call (the one that compiles it) `timed` up to its results' being ready."""
+    called = False
+
+    def call(*args):
+        nonlocal called
+        if called:
+            return fn(*args)
+        called = True
+        with timed(what, show):
+            return jax.block_until_ready(fn(*args))
+
+    return call
+
+
 class Progress:
     """One-line progress of a run: env steps done of `total_steps`, env steps/s and ETA (tqdm).
 
     The rate counts only steps of this process (from `initial`), so a resumed run's ETA is right.
+    `disable` is tqdm's (`shown` gives it).
     """
 
-    def __init__(self, total_steps: int, initial: int = 0, disable: bool = False, file=None):
+    def __init__(self, total_steps: int, initial: int = 0, disable: bool | None = False, file=None):
         self.n = int(initial)
         self._bar = tqdm(
             total=total_steps,

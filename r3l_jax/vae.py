@@ -24,6 +24,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from r3l_jax import run_log
 from r3l_jax.config import Config, ConvSpec
 from r3l_jax.gradients import any_nonfinite, gradient_step
 from r3l_jax.networks import ConvTrunk, conv3x3, depth_to_space, pixels_to_signed_unit
@@ -224,6 +225,9 @@ def encode_observation(networks: VAENetworks, params: Params, obs: dict, image_k
     return {"latent": latent, **{k: v for k, v in obs.items() if k != image_key}}
 
 
+LOSS_EVERY = 100  # pretraining steps per loss shown on its bar
+
+
 def pretrain(
     networks: VAENetworks,
     config: Config,
@@ -231,11 +235,14 @@ def pretrain(
     images: jax.Array,
     key: jax.Array,
     num_steps: int,
+    progress: bool = False,
 ) -> tuple[VAEState, dict[str, np.ndarray]]:
     """Train on a fixed set of random-state images (uniform minibatches with replacement).
 
     A host loop over one jitted step: the pretraining happens once, before RL, and a Python loop
     avoids the slow conv-inside-a-loop path of XLA:CPU. Returns the state and per-step metrics.
+    `progress`: a bar of the steps (`run_log.bar`) with the mean loss of each LOSS_EVERY steps, read
+    once per LOSS_EVERY steps so that the host waits for the device no more often.
     """
     update = make_update(networks, config)
     batch_size = min(config.vae.batch_size, images.shape[0])
@@ -247,9 +254,14 @@ def pretrain(
         return update(state, images[index], key_update)
 
     history = []
-    for step_key in jax.random.split(key, num_steps):
-        state, metrics = step(state, images, step_key)
-        history.append(metrics)
+    with run_log.bar(num_steps, "VAE pretraining", "step", progress) as steps:
+        for step_key in jax.random.split(key, num_steps):
+            state, metrics = step(state, images, step_key)
+            history.append(metrics)
+            if len(history) % LOSS_EVERY == 0 and not steps.disable:
+                losses = jax.device_get([m["vae/loss"] for m in history[-LOSS_EVERY:]])
+                steps.set_postfix(loss=f"{np.mean(losses):.1f}", refresh=False)
+            steps.update()
     return state, {k: np.asarray([m[k] for m in history]) for k in history[0]}
 
 

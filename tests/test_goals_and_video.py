@@ -172,3 +172,20 @@ def test_bead_examples_toward_the_middle():
     assert np.all(np.abs(offsets) < 0.015)
     with pytest.raises(ValueError, match="object state of shape \\(4,\\)"):
         goals.goal_states(env, jax.random.key(0), 8, goal=np.zeros(3))
+
+
+def test_rollouts_in_calls_of_a_few_decisions_are_the_single_call_bitwise():
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+    from envs import goals
+
+    env = envs.load("valve", physics="c", image_size=None)
+    key, starts, done = jax.random.key(0), jnp.zeros((2, 1)), []
+    in_calls = goals._random_claw_rollouts(env)(key, starts, done.append)
+    assert done == [2 * goals.DECISIONS_PER_CALL] * (goals.DECISIONS // goals.DECISIONS_PER_CALL)
+    whole = goals._random_claw_rollouts(env, goals.DECISIONS)(key, starts)
+    assert in_calls.physics.qpos.shape[:2] == (2, goals.DECISIONS)
+    for a, b in zip(jax.tree.leaves(in_calls), jax.tree.leaves(whole)):
+        np.testing.assert_array_equal(a, b)

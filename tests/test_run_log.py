@@ -132,3 +132,32 @@ def test_progress_shows_rate_and_counts_from_initial():
     quiet.update(3)
     quiet.close()
     assert quiet.n == 3
+
+
+class Terminal(io.StringIO):
+    """A stderr that says it is a terminal."""
+
+    def isatty(self):
+        return True
+
+
+def test_bars_show_on_a_terminal_only_and_never_with_no_progress(monkeypatch):
+    for stream, show, drawn in ((Terminal(), True, True), (io.StringIO(), True, False), (Terminal(), False, False)):
+        monkeypatch.setattr(sys, "stderr", stream)
+        with run_log.bar(4, "examples", "example", show) as bar:
+            bar.update(4)
+        assert ("examples: 100%" in stream.getvalue()) == drawn
+
+
+def test_a_stage_with_no_count_gets_a_line_then_its_time_and_a_first_call_alone_is_timed(monkeypatch):
+    err = io.StringIO()  # not a terminal: the lines stay, as in a log
+    monkeypatch.setattr(sys, "stderr", err)
+    calls = []
+    double = run_log.timed_first_call(lambda x: calls.append(x) or jnp.asarray(2 * x), "compiling the cycle", True)
+    assert double(1) == 2 and double(2) == 4 and calls == [1, 2]
+    lines = err.getvalue().splitlines()
+    assert lines[0] == "compiling the cycle ..." and lines[1].startswith("compiling the cycle: ")
+    assert lines[1].endswith(" s") and len(lines) == 2
+    with run_log.timed("drawing", False):
+        pass
+    assert len(err.getvalue().splitlines()) == 2

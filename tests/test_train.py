@@ -117,7 +117,8 @@ def test_a_checkpoint_evaluated_again_gives_the_numbers_the_run_logged(whole, tm
     summary = json.loads((run_dir / train.SUMMARY_FILE).read_text())
     assert (record["eval_measure"], record["eval_success"]) == (summary["eval_measure"], summary["eval_success"])
     assert (run_dir / "videos" / "40" / "eval_start_0.gif").exists()
-    capsys.readouterr()
+    err = capsys.readouterr().err  # not a terminal: the stage's lines, but no bar
+    assert "compiling and running the evaluation (2 seeds x 8 starts): " in err and "\r" not in err
     assert evaluate.main([str(run_dir), "--videos", "0"]) == 1  # it never replaces what it wrote
     assert "40.json exists already" in capsys.readouterr().err
     assert evaluate.main([str(run_dir), "--step", "7"]) == 1

@@ -1,7 +1,9 @@
 """beta-VAE: KL and likelihoods by hand, the loss by hand (jitted and not), pretraining lowers the
-loss, the frozen encoding is deterministic, and the linear probe."""
+loss (and its bar changes no number), the frozen encoding is deterministic, and the linear probe."""
 
 import dataclasses
+import io
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -118,3 +120,17 @@ def test_spatial_soft_argmax_and_keypoint_encoder():
     typo = dataclasses.replace(CONFIG, vae=dataclasses.replace(CONFIG.vae, encoder_head="keypoint"))
     with pytest.raises(ValueError, match="encoder_head must be one of"):
         vae.make_networks(typo)
+
+
+def test_the_pretraining_bar_shows_the_loss_of_each_chunk_and_changes_no_number(setup, monkeypatch, capsys):
+    networks, state = setup
+    images, _ = clock_hand_images(jax.random.key(3), 32, 16)
+    quiet = vae.pretrain(networks, CONFIG, state, images, jax.random.key(4), 4)
+    monkeypatch.setattr(vae, "LOSS_EVERY", 2)
+    terminal = io.StringIO()
+    terminal.isatty = lambda: True
+    monkeypatch.setattr(sys, "stderr", terminal)
+    shown = vae.pretrain(networks, CONFIG, state, images, jax.random.key(4), 4, progress=True)
+    assert "VAE pretraining: 100%" in terminal.getvalue() and "loss=" in terminal.getvalue()
+    for a, b in zip(jax.tree.leaves(quiet), jax.tree.leaves(shown)):
+        np.testing.assert_array_equal(a, b)
