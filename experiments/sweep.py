@@ -1,6 +1,7 @@
 """Reproduce the paper's simulated figures: every (task, method) trained with its seeds vmapped.
 
     python -m experiments.sweep --seeds 10                      # Fig. 7's five methods on the three tasks
+    python -m experiments.sweep --seeds 10 --plan               # its runs, budgets and estimated time; runs nothing
     python -m experiments.sweep --seeds 10 --figures 4          # the eight Fig. 4 cells on the free object
     python -m experiments.sweep --tasks valve --profile cpu --out runs/valve_cpu
     python -m experiments.sweep ... --resume                    # skip finished runs, resume interrupted ones
@@ -13,7 +14,8 @@ several reset states (the free object's three, which the paper averages) runs on
 directory holding another sweep is refused. `--env-steps` (default: each task's budget in the
 profile) is a run's length, not its identity: a resumed sweep may raise it, and every run that has
 finished fewer steps goes on from its last checkpoint (on an accelerator lent for minutes at a time,
-a sweep can grow in chunks). The figures are written at the end.
+a sweep can grow in chunks). The figures are written at the end. The sweep prints its plan first
+(`plan_text`), and `--plan` prints it alone.
 Every run spreads its seeds over all visible devices (and hosts); process 0 writes the files.
 """
 
