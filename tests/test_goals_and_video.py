@@ -187,5 +187,8 @@ def test_rollouts_in_calls_of_a_few_decisions_are_the_single_call_bitwise():
     assert done == [2 * goals.DECISIONS_PER_CALL] * (goals.DECISIONS // goals.DECISIONS_PER_CALL)
     whole = goals._random_claw_rollouts(env, goals.DECISIONS)(key, starts)
     assert in_calls.physics.qpos.shape[:2] == (2, goals.DECISIONS)
-    for a, b in zip(jax.tree.leaves(in_calls), jax.tree.leaves(whole)):
+    def arrays(states):  # all but the keys
+        return jax.tree.leaves((states.physics, states.obs, states.metrics))
+
+    for a, b in zip(arrays(in_calls), arrays(whole)):
         np.testing.assert_array_equal(a, b)
