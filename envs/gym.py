@@ -11,11 +11,11 @@ Observations are those of `envs.load(task)`: a Dict of `pixels` (uint8 HxWx3; ab
 `image_size=None`), `claw_qpos` (9) and `last_action` (9). Actions are the 9 normalized joint commands
 in [-1, 1]. `info` holds the state's metrics (true reward, evaluation measure, success, object pose,
 state_obs, ...) and `steps`, the control steps since the last reset. The reward is the task's true
-reward, which R3L itself never reads (it learns its own from goal examples).
+reward, the one the oracle methods (`sac_true`) learn from; R3L learns its own from goal examples.
 
 Reset-free, as the envs are: `terminated` is always False, and `truncated` too unless
-`episode_steps` is given, when it is True every `episode_steps` steps after a reset. What `reset`
-does:
+`episode_steps` is given, when it is True once `episode_steps` steps have passed since the last
+reset. What `reset` does:
 * `reset(seed=s)`, and the first `reset()`: the training start (`env.reset`), with a JAX key from
   the seed.
 * a later `reset()`: nothing moves; the claw and the object stay where they are and only the
