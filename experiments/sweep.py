@@ -202,6 +202,7 @@ def steps_left(run_dir: Path, env_steps: int) -> int:
 
 
 def duration(seconds: float) -> str:
+    """`seconds` in whole minutes, at least one: an estimate has no finer grain."""
     minutes = round(seconds / 60)
     hours, minutes = divmod(minutes, 60)
     return f"{hours} h {minutes:02d} min" if hours else f"{max(minutes, 1)} min"
@@ -236,10 +237,9 @@ def plan_text(plan: Plan, args: argparse.Namespace) -> str:
     else:
         estimate = (
             f"wall clock: ~{duration(total / rate)} of training, an estimate from the {plan.profile} profile's "
-            f"measured rate of R3L on the valve at {args.seeds // devices} seeds a device ({rate:.1f} env steps/s "
-            "per seed); "
-            "other methods and machines run at other rates, and goal examples, VAE pretraining, compiles and "
-            "evaluations add to it"
+            f"measured rates of R3L on the valve ({rate:.1f} env steps/s per seed at {args.seeds // devices} seeds "
+            "a device); other methods and machines run at other rates, and goal examples, VAE pretraining, "
+            "compiles and evaluations add to it"
         )
         lines.append(textwrap.fill(estimate, 100, initial_indent="  ", subsequent_indent="    "))
     lines.append(f"  figures: {plan.out / figures.DEFAULT_OUT}/ and {plan.out / figures.REPORT_FILE}")
