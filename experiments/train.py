@@ -316,7 +316,7 @@ def goal_examples(
     )
 
 
-def random_state_images(run_dir: Path, config: RunConfig, progress: bool) -> dict[str, np.ndarray]:
+def random_state_images(run_dir: Path, config: RunConfig, progress: bool = False) -> dict[str, np.ndarray]:
     """The observations of random states the VAE pretrains on, cached in the run directory."""
     c = config.iteration
     return cached(
