@@ -187,6 +187,7 @@ def test_rollouts_in_calls_of_a_few_decisions_are_the_single_call_bitwise():
     assert done == [2 * goals.DECISIONS_PER_CALL] * (goals.DECISIONS // goals.DECISIONS_PER_CALL)
     whole = goals._random_claw_rollouts(env, goals.DECISIONS)(key, starts)
     assert in_calls.physics.qpos.shape[:2] == (2, goals.DECISIONS)
+
     def arrays(states):  # all but the keys
         return jax.tree.leaves((states.physics, states.obs, states.metrics))
 
