@@ -216,7 +216,7 @@ class Iteration:
     program: str
 
 
-def _roles(method: methods.Method) -> tuple[tuple[str, methods.PolicyRole], ...]:
+def policy_roles(method: methods.Method) -> tuple[tuple[str, methods.PolicyRole], ...]:
     # The second policy lives in the train state's `perturb` slot, whichever role it plays.
     return (("forward", method.forward),) + (() if method.second is None else (("perturb", method.second),))
 
@@ -226,7 +226,7 @@ def reward_weights(config: IterationConfig) -> dict[str, ts.RewardWeights]:
     return {
         name: ts.RewardWeights(extrinsic * role.extrinsic_weight, rnd * role.rnd_weight)
         for (name, role), extrinsic, rnd in zip(
-            _roles(config.method_spec), config.extrinsic_weights, config.rnd_weights
+            policy_roles(config.method_spec), config.extrinsic_weights, config.rnd_weights
         )
     }
 
@@ -273,13 +273,7 @@ def make_iteration(
         """What the learners see of a batch of env states (and what the replay keeps)."""
         if method.observation == "state":
             return {"state": env_state.metrics["state_obs"]}
-        obs = dict(env_state.obs)
-        if method.encoder == "vae":
-            # Stored once at collection, so no SAC update of a VAE method runs a convolution.
-            obs["latent"] = vae.encode(networks.vae, vae_state.params, obs["pixels"])
-            if config.rewards_read_latent:
-                del obs["pixels"]  # no learner reads them again
-        return obs
+        return learner_observation(config, networks, env_state.obs, vae_state)
 
     def transition(next_env: envs.State, action: jax.Array) -> dict:
         return {"action": action, **({"reward": next_env.reward} if stores_true_reward else {})}
@@ -299,15 +293,12 @@ def make_iteration(
         num_seeds=seeds_per_device * (1 if config.shared_replay or method.second is None else 2),
         memory_bytes=memory_bytes,
     )
-    roles = _roles(method)
+    roles = policy_roles(method)
     policy_updates = {
         name: ts.make_policy_update(networks, learner, replay, weights)
         for name, weights in reward_weights(config).items()
     }
     vice_update = None if networks.vice is None else vice.make_update(networks.vice, learner)
-
-    def learners(role: methods.PolicyRole) -> ts.PolicyLearners:
-        return ts.PolicyLearners(vice=role.extrinsic == "vice", rnd=role.rnd)
 
     def init(key: jax.Array, vae_state) -> RunState:
         key_train, key_env = jax.random.split(key)
@@ -316,8 +307,8 @@ def make_iteration(
             learner,
             replay,
             key_train,
-            forward=learners(method.forward),
-            perturb=None if method.second is None else learners(method.second),
+            forward=policy_learners(method.forward),
+            perturb=None if method.second is None else policy_learners(method.second),
             vae_state=vae_state,
             shared_replay=config.shared_replay,
         )
@@ -327,10 +318,6 @@ def make_iteration(
             jax.tree.map(lambda s: jnp.zeros((H,) + s.shape, s.dtype), one_transition),
         )
         return RunState(train, env_state, segment, jnp.zeros((), jnp.int32))
-
-    def replay_of(train: ts.TrainState, name: str):
-        own = getattr(train, name).replay
-        return train.forward.replay if own is None else own
 
     def write(buffer: dict, index: jax.Array, item: dict) -> dict:
         return jax.tree.map(lambda b, x: b.at[index].set(x), buffer, item)
@@ -419,22 +406,8 @@ def make_iteration(
         return run.replace(train=train.replace(**{owner: policy}), turn_step=jnp.zeros((), jnp.int32))
 
     def vice_step(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-        """One step of every classifier: `batch_size` goal examples against as many replay images."""
-        train, metrics = run.train, {}
-        key, *keys = jax.random.split(train.key, 1 + len(roles))
-        batch = learner.vice.batch_size
-        for (name, role), step_key in zip(roles, keys):
-            if role.extrinsic != "vice":
-                continue
-            examples = goals.forward if role.goal == "task" else goals.second
-            encode = goal_encoder(config, networks, train.vae)
-            policy = getattr(train, name)
-            classifier, step_metrics = classifier_step(
-                vice_update, policy.vice, examples, replay, replay_of(train, name), batch, step_key, encode
-            )
-            train = train.replace(**{name: policy.replace(vice=classifier)})
-            metrics.update(_prefixed(name, step_metrics))
-        return run.replace(train=train.replace(key=key)), metrics
+        train, metrics = classifiers_step(config, networks, learner, vice_update, replay, run.train, goals)
+        return run.replace(train=train), metrics
 
     program = config.program
 
@@ -517,6 +490,57 @@ def make_iteration(
         env_steps_per_cycle=H * E * len(roles),
         program=program,
     )
+
+
+def policy_learners(role: methods.PolicyRole) -> ts.PolicyLearners:
+    """The reward learners a policy of `role` owns."""
+    return ts.PolicyLearners(vice=role.extrinsic == "vice", rnd=role.rnd)
+
+
+def learner_observation(config: IterationConfig, networks: ts.Networks, obs: dict, vae_state) -> dict:
+    """What the learners see of on-board observations (pixels, claw_qpos, last_action; any batch
+    shape) of a pixel method, and what the replay keeps of them."""
+    obs = dict(obs)
+    if config.method_spec.encoder == "vae":
+        # Stored once at collection, so no SAC update of a VAE method runs a convolution.
+        obs["latent"] = vae.encode(networks.vae, vae_state.params, obs["pixels"])
+        if config.rewards_read_latent:
+            del obs["pixels"]  # no learner reads them again
+    return obs
+
+
+def replay_of(train: ts.TrainState, name: str) -> ReplayState:
+    """The buffer policy `name` learns from: its own, or the forward policy's shared one."""
+    own = getattr(train, name).replay
+    return train.forward.replay if own is None else own
+
+
+def classifiers_step(
+    config: IterationConfig,
+    networks: ts.Networks,
+    learner: Config,
+    vice_update: Callable,
+    replay: Replay,
+    train: ts.TrainState,
+    goals: GoalExamples,
+) -> tuple[ts.TrainState, dict]:
+    """One step of every classifier: `batch_size` goal examples against as many replay images."""
+    metrics = {}
+    roles = policy_roles(config.method_spec)
+    key, *keys = jax.random.split(train.key, 1 + len(roles))
+    batch = learner.vice.batch_size
+    for (name, role), step_key in zip(roles, keys):
+        if role.extrinsic != "vice":
+            continue
+        examples = goals.forward if role.goal == "task" else goals.second
+        encode = goal_encoder(config, networks, train.vae)
+        policy = getattr(train, name)
+        classifier, step_metrics = classifier_step(
+            vice_update, policy.vice, examples, replay, replay_of(train, name), batch, step_key, encode
+        )
+        train = train.replace(**{name: policy.replace(vice=classifier)})
+        metrics.update(_prefixed(name, step_metrics))
+    return train.replace(key=key), metrics
 
 
 def goal_encoder(config: IterationConfig, networks: ts.Networks, vae_state) -> Callable | None:

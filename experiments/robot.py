@@ -1,0 +1,255 @@
+"""Learn on a robot, or its digital twin: an actor process that owns the hand and a learner process.
+
+    python -m experiments.robot --twin valve --latency-ms 30 --speed 5 --out runs/twin
+    python -m experiments.robot --dclaw /dev/ttyUSB0 --camera 0 --goal-images DIR --out runs/real
+    python -m experiments.robot --camera 0 --capture-goals 20 --goal-images DIR   # photos of success
+
+By default (`--role both`) this process is the actor (`experiments.robot_actor`) and starts the
+learner (`experiments.robot_learner`) as a second process on the same run directory; on two hosts,
+run `--role learner` beside the GPU and `--role actor` beside the hand, with `--transitions` and
+`--params` the learner's `tcp://` endpoints (it binds them, the actor connects). The learner stops
+after `--env-steps` transitions; the actor, then or on Ctrl-C, SIGTERM or the stop file
+`<out>/STOP`, parks the hand. A learner started again on the same `--out` resumes from its
+checkpoint. Without `--goal-images` the twin's classifier learns from simulated goal examples.
+
+A port or camera that cannot be opened, a goal folder without a usable image, or a latency or speed
+the clock cannot keep ends with one line naming it and exit status 2, before the hand moves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from PIL import Image
+
+import envs
+from envs import goals as goal_data
+from envs.robot import (
+    OpenCVCamera,
+    RobotError,
+    RobotStopped,
+    SafeRobot,
+    SafetyConfig,
+    TwinConfig,
+    joint_limits,
+    make_twin,
+    open_dclaw,
+    stop_on_signals,
+)
+from envs.robot.protocol import PERIOD
+from experiments import train as sim_train
+from experiments.profiles import PROFILES, RunConfig, make_run_config
+from experiments.robot_actor import Actor, ActorSettings
+from experiments.robot_learner import Learner, LearnerError, LearnerSettings, make_parts, run_learner
+from r3l_jax import methods, transport
+from r3l_jax.run_log import show_messages
+
+logger = logging.getLogger("r3l_jax")
+STOP_FILE = "STOP"
+# Goal photos are saved larger than any image size, so one folder serves every profile.
+CAPTURE_SIZE = 128
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    robot = parser.add_mutually_exclusive_group()
+    robot.add_argument("--twin", choices=list(envs.TASKS), help="the task's digital twin")
+    robot.add_argument("--dclaw", metavar="PORT", help="the D'Claw's serial port, e.g. /dev/ttyUSB0")
+    parser.add_argument("--camera", help="the D'Claw's camera: a device index or a video file or stream")
+    parser.add_argument("--task", choices=list(envs.TASKS), default="valve", help="the D'Claw's task (default valve)")
+    parser.add_argument("--crop", type=float, nargs=4, metavar=("L", "T", "R", "B"), help="camera crop, fractions")
+    parser.add_argument("--goal-images", help="a folder of goal photos (required with --dclaw)")
+    parser.add_argument(
+        "--capture-goals", type=int, metavar="N", help="save N camera frames into --goal-images, then exit"
+    )
+    parser.add_argument("--capture-every", type=float, default=1.0, help="seconds between captured frames")
+    parser.add_argument("--out", help="run directory of the learner's checkpoints (required but with --capture-goals)")
+    parser.add_argument("--method", choices=list(methods.METHODS), default="r3l")
+    parser.add_argument("--profile", choices=("auto",) + PROFILES, default="auto")
+    parser.add_argument("--env-steps", type=int, help="transitions the learner takes (default: the profile's)")
+    parser.add_argument("--updates-per-transition", type=int, default=1, help="K: gradient steps per transition")
+    parser.add_argument("--checkpoint-every", type=int, default=500, help="transitions between checkpoints")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--latency-ms", type=float, default=0.0, help="the twin's action latency")
+    parser.add_argument("--observation-latency-ms", type=float, default=0.0, help="the twin's observation latency")
+    parser.add_argument("--pixel-noise", type=float, default=0.0, help="the twin's camera noise (0..255 levels)")
+    parser.add_argument("--speed", type=float, default=1.0, help="the twin's pace, times real time")
+    parser.add_argument("--role", choices=("both", "actor", "learner"), default="both")
+    parser.add_argument("--transitions", help="transitions endpoint (default ipc://<out>/transitions)")
+    parser.add_argument("--params", help="parameters endpoint (default ipc://<out>/params)")
+    parser.add_argument("--actor-steps", type=int, help="stop the actor after this many control steps")
+    args = parser.parse_args(argv)
+    if args.twin is None and args.dclaw is None and (args.capture_goals is None or args.camera is None):
+        parser.error("give --twin TASK or --dclaw PORT (or --camera with --capture-goals)")
+    if args.capture_goals is None:
+        if args.out is None:
+            parser.error("--out is required")
+    elif args.goal_images is None:
+        parser.error("--capture-goals needs --goal-images, the folder to save into")
+    if args.dclaw is not None and args.capture_goals is None and args.goal_images is None:
+        parser.error("--dclaw needs --goal-images: a real robot's reward comes from photos of success")
+    for name in ("env_steps", "updates_per_transition", "checkpoint_every", "actor_steps", "capture_goals"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    args.out = None if args.out is None else Path(args.out).absolute()
+    return args
+
+
+def run_config(args: argparse.Namespace) -> RunConfig:
+    task = args.twin or args.task
+    config = make_run_config(
+        sim_train.resolve_profile(args.profile), task, args.method, updates_per_step=args.updates_per_transition
+    )
+    return dataclasses.replace(config, seed=args.seed, env_steps=args.env_steps or config.env_steps)
+
+
+def twin_config(args: argparse.Namespace) -> TwinConfig:
+    return TwinConfig(
+        action_latency=args.latency_ms / 1000,
+        observation_latency=args.observation_latency_ms / 1000,
+        pixel_noise=args.pixel_noise,
+        seed=args.seed,
+    )
+
+
+def endpoints(args: argparse.Namespace) -> tuple[str, str]:
+    return (args.transitions or f"ipc://{args.out}/transitions", args.params or f"ipc://{args.out}/params")
+
+
+def open_robot(args: argparse.Namespace, image_size: int):
+    """The twin or the D'Claw with its camera; RobotError, before anything moves, if it cannot be used."""
+    if args.twin is not None:
+        return make_twin(args.twin, twin_config(args), speed=args.speed, image_size=image_size)
+    if args.speed != 1.0 or args.latency_ms or args.observation_latency_ms or args.pixel_noise:
+        raise RobotError("--speed, --latency-ms and --pixel-noise are settings of the twin, not of a D'Claw")
+    if args.camera is None:
+        raise RobotError("--dclaw needs --camera, its frames")
+    camera = OpenCVCamera(camera_source(args.camera), image_size, args.crop)
+    try:
+        return open_dclaw(args.dclaw, camera=camera)
+    except Exception:
+        camera.close()
+        raise
+
+
+def camera_source(source: str) -> int | str:
+    """A device index ("0") as OpenCV wants it, anything else as a file or stream."""
+    return int(source) if source.isdigit() else source
+
+
+def capture_goals(args: argparse.Namespace) -> list[Path]:
+    """`--capture-goals` frames, `--capture-every` seconds apart, saved as PNGs into `--goal-images`."""
+    folder = Path(args.goal_images)
+    folder.mkdir(parents=True, exist_ok=True)
+    if args.twin is not None:
+        twin = make_twin(args.twin, twin_config(args), speed=args.speed, image_size=CAPTURE_SIZE)
+        grab, close = twin.grab_frame, twin.close
+    else:
+        camera = OpenCVCamera(camera_source(args.camera), CAPTURE_SIZE, args.crop)
+        grab, close = camera.grab, camera.close
+    stamp, paths = time.strftime("%Y%m%d-%H%M%S"), []
+    try:
+        while len(paths) < args.capture_goals:
+            frame = grab()
+            if frame is not None:
+                paths.append(folder / f"goal_{stamp}_{len(paths):03d}.png")
+                Image.fromarray(frame).save(paths[-1])
+                print(f"saved {paths[-1]}", flush=True)
+            time.sleep(args.capture_every)
+    finally:
+        close()
+    return paths
+
+
+def learner_main(args: argparse.Namespace, config: RunConfig) -> None:
+    photos = (
+        None if args.goal_images is None else goal_data.load_goal_images(args.goal_images, config.iteration.image_size)
+    )
+    parts = make_parts(config)
+    sim_train.check_directory(args.out)
+    stopped: list[int] = []
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, lambda signum, _frame: stopped.append(signum))
+    with sim_train.held(args.out):
+        resumed = any((args.out / "checkpoints").glob("[0-9]*"))
+        goals = sim_train.goal_examples(args.out, config, photos, resumed)
+        link = transport.LearnerLink(*endpoints(args))
+        try:
+            learner = Learner(parts, args.out, goals, link, LearnerSettings(checkpoint_every=args.checkpoint_every))
+            run_learner(learner, config.env_steps, lambda: bool(stopped))
+        finally:
+            link.close()
+
+
+def actor_main(args: argparse.Namespace, config: RunConfig, robot, done=lambda: False) -> None:
+    """Act until `--actor-steps`, `done()`, or a stop parks the hand; the hand is parked at the end."""
+    parts = make_parts(config)
+    hand = SafeRobot(robot, joint_limits(_model(args, robot)), SafetyConfig(stop_file=str(args.out / STOP_FILE)))
+    watchdog = hand.start_watchdog(poll=PERIOD / 10)
+    stop_on_signals(hand)
+    link = transport.ActorLink(*endpoints(args))
+    try:
+        actor = Actor(parts, hand, link, ActorSettings(seed=args.seed))
+        while not done() and (args.actor_steps is None or actor.steps < args.actor_steps):
+            if not actor.step():
+                time.sleep(PERIOD / 2)  # no policy yet: the watchdog holds the hand meanwhile
+        hand.request_stop("the actor's run ended")
+        hand.check()
+    except RobotStopped as stop:
+        logger.info("actor: %s", stop)
+    finally:
+        watchdog.set()
+        link.close()
+        robot.close()
+
+
+def _model(args: argparse.Namespace, robot):
+    """The MuJoCo model whose joint limits bound the targets: the twin's own, or the task's for a D'Claw."""
+    return robot.env.mj_model if args.twin is not None else envs.load(args.task, physics="c").mj_model
+
+
+def both_main(argv: list[str], args: argparse.Namespace, config: RunConfig, robot) -> int:
+    learner = subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"])
+    try:
+        actor_main(args, config, robot, done=lambda: learner.poll() is not None)
+    finally:
+        if learner.poll() is None:
+            learner.send_signal(signal.SIGTERM)  # it checkpoints and exits
+        learner.wait()
+    return learner.returncode
+
+
+def main(argv=None) -> int:
+    show_messages()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    try:
+        if args.capture_goals is not None:
+            capture_goals(args)
+            return 0
+        config = run_config(args)
+        make_parts(config)  # refuses a method a robot cannot run
+        if args.goal_images is not None:
+            goal_data.load_goal_images(args.goal_images, config.iteration.image_size)
+        if args.role == "learner":
+            learner_main(args, config)
+            return 0
+        robot = open_robot(args, config.iteration.image_size)
+        if args.role == "actor":
+            actor_main(args, config, robot)
+            return 0
+        return both_main(argv, args, config, robot)
+    except (RobotError, LearnerError, transport.TransportError, goal_data.GoalImageError, sim_train.RunError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

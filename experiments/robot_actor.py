@@ -1,0 +1,138 @@
+"""The actor of the actor/learner split: owns the robot, behind `SafeRobot`, and keeps its clock.
+
+Each control step (`PERIOD`, 10 Hz of the robot's clock) it observes what the robot has on board
+(the camera frame, the joint angles, the last action sent), samples an action from the policy
+whose turn it is (`robot_learner.acting_policy`: the same alternation as the learner's; SAC's
+stochastic action, deterministic=False, as in training), sends it through the safety layer, waits
+for the next step's start and streams the numbered transition (`transport.transition_message`).
+
+It acts with the newest parameters that have arrived and never waits for the learner once it has
+had one message: if the learner stalls or dies, it goes on with its last policy, keeping its
+transitions in the bounded outbox, and re-sends them when a learner says it lacks them. Before the
+first message it has no policy, and the hand stays held by the safety layer's watchdog. Its first
+transition is numbered after the last one the learner holds, so a restarted actor goes on where
+the learner is. A dropped camera frame is replaced by the last frame that arrived.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from envs import dclaw
+from envs.robot import Robot, SafeRobot
+from envs.robot.protocol import PERIOD
+from experiments.robot_learner import Parts, acting_policy
+from r3l_jax import iteration as it
+from r3l_jax import sac, transport, vae
+
+logger = logging.getLogger("r3l_jax")
+
+
+def observe(robot: Robot, last_action: np.ndarray, last_frame: np.ndarray) -> dict:
+    """What the robot has on board now: frame (the last one where the camera dropped it), joints, action."""
+    frame = robot.grab_frame()
+    return {
+        "pixels": last_frame if frame is None else frame,
+        "claw_qpos": np.asarray(robot.read_joints(), np.float32),
+        "last_action": np.asarray(last_action, np.float32),
+    }
+
+
+def parameter_templates(parts: Parts) -> dict:
+    """The structure the learner's parameter messages restore into."""
+    key = jax.random.key(0)
+    agent = sac.init(parts.networks.sac, parts.learner, key)
+    policies = {
+        name: {"actor_params": agent.actor_params, "critic_params": agent.critic_params} for name in parts.roles
+    }
+    uses_vae = parts.networks.vae is not None
+    return {"policies": policies, "vae": vae.init(parts.networks.vae, key) if uses_vae else None}
+
+
+def make_act(parts: Parts):
+    """`act(agent, vae_state, obs, key) -> action (9,)`, jitted: the learners' view of `obs`, then SAC."""
+    c, networks = parts.config.iteration, parts.networks
+
+    @jax.jit
+    def act(agent: sac.SACState, vae_state, obs: dict, key: jax.Array) -> jax.Array:
+        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], obs)
+        seen = it.learner_observation(c, networks, batch, vae_state)
+        return sac.act(networks.sac, agent, seen, key, deterministic=False)[0]
+
+    return act
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorSettings:
+    outbox: int = 36_000  # transitions kept for re-sending: an hour at 10 Hz
+    seed: int = 0
+
+
+class Actor:
+    """One control step per `step()`, paced by the robot's clock from the first policy on."""
+
+    def __init__(
+        self, parts: Parts, hand: SafeRobot, link: transport.ActorLink, settings: ActorSettings = ActorSettings()
+    ):
+        self.parts, self.hand, self.robot, self.link = parts, hand, hand.robot, link
+        self.templates = parameter_templates(parts)
+        self.agent_template = sac.init(parts.networks.sac, parts.learner, jax.random.key(0))
+        self.act = make_act(parts)
+        self.outbox = transport.Outbox(settings.outbox)
+        self.key = jax.random.key(settings.seed)
+        self.policies: dict | None = None
+        self.status: transport.LearnerStatus | None = None
+        self.seq = 0
+        self.steps = 0  # control steps taken by this actor
+        self.obs: dict | None = None
+        self.next_time = 0.0
+
+    def _receive(self) -> None:
+        message = self.link.latest()
+        if message is None:
+            return
+        status, parameters = message
+        restored = serialization.from_state_dict(self.templates, parameters)
+        self.policies = {
+            "agents": {name: self.agent_template.replace(**p) for name, p in restored["policies"].items()},
+            "vae": restored["vae"],
+        }
+        previous, self.status = self.status, status
+        if previous is None and not self.outbox.messages:
+            self.seq = status.held + 1  # a (re)started actor numbers on from the learner
+            self.outbox.rewind(self.seq)
+        elif previous is None or (status.incarnation, status.resends) != (previous.incarnation, previous.resends):
+            logger.info("actor: the learner holds transitions up to %d; re-sending from there", status.held)
+            self.outbox.rewind(status.held + 1)
+        self.outbox.forget_through(status.saved)
+
+    def step(self) -> bool:
+        """One control step, or, before the first policy has arrived, a check for it; whether it acted."""
+        self._receive()
+        if self.policies is None:
+            return False
+        clock = self.robot.clock
+        if self.obs is None:
+            size = self.parts.config.iteration.image_size
+            blank = np.zeros((size, size, 3), np.uint8)  # seen only if the very first frame is dropped
+            self.obs = observe(self.robot, np.zeros(dclaw.NUM_JOINTS, np.float32), blank)
+            self.next_time = clock.now()
+        name = acting_policy(self.parts, self.seq)
+        action = self.act(
+            self.policies["agents"][name], self.policies["vae"], self.obs, jax.random.fold_in(self.key, self.seq)
+        )
+        last_action = self.hand.act(np.asarray(action))
+        # A late step delays the steps after it rather than shortening them.
+        self.next_time = max(self.next_time + PERIOD, clock.now())
+        clock.sleep_until(self.next_time)
+        next_obs = observe(self.robot, last_action, self.obs["pixels"])
+        self.outbox.add(self.seq, transport.transition_message(self.seq, self.obs, action, next_obs))
+        self.outbox.flush(self.link.send)
+        self.obs, self.seq, self.steps = next_obs, self.seq + 1, self.steps + 1
+        return True

@@ -1,0 +1,360 @@
+"""The learner of the actor/learner split: the replay and the updates, fed by a robot's actor.
+
+It runs the simulated iteration's own pieces, one received transition at a time: the observation
+the learners see (`iteration.learner_observation`: the frozen VAE's latent), the train state
+(`train_state.make_train_state`), each policy's update (`train_state.make_policy_update`) and the
+classifiers' step (`iteration.classifiers_step`). The turn structure is Algorithm 1's: the policy
+acting on transition `seq` is the method's policy number (seq // H) mod (number of policies), so
+R3L's task policy and perturbation controller alternate every H steps, as in simulation. Each
+accepted transition is followed by K = `updates_per_step` updates of the policy that took it (none
+until the replay holds a turn, as in simulation); a turn's H transitions enter the replay when it
+ends, and then n_VICE classifier steps follow.
+
+Transitions are accepted strictly in sequence: one numbered `held + 1` enters, an older one is a
+duplicate and a newer one a gap, both dropped and counted, and a gap asks the actor to re-send
+(`transport.LearnerStatus`). The state, replay and turn in progress included, is checkpointed
+with `r3l_jax.checkpoint` every `checkpoint_every` transitions and on SIGTERM/SIGINT, and a
+learner started on the same run directory resumes from it; the transitions it had held past that
+checkpoint come again from the actor's outbox, so none is lost or counted twice.
+
+Differences from the simulated iteration: the robot has no resets and no true reward, so only
+reset-free methods with a learned reward run (`check_method`); the replay also keeps each
+transition's sequence number (`seq`, which no update reads), so a replay can be checked against
+the actor's numbering; and the updates of a step run after its transition arrives, where in
+simulation they overlap the step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import time
+import uuid
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+
+from envs import dclaw
+from experiments import train as sim_train
+from experiments.profiles import RunConfig
+from r3l_jax import checkpoint, counters, transport, vae, vice
+from r3l_jax import iteration as it
+from r3l_jax import train_state as ts
+from r3l_jax.config import Config
+from r3l_jax.replay import Replay, make_replay
+
+logger = logging.getLogger("r3l_jax")
+
+
+class LearnerError(RuntimeError):
+    """A learner that cannot start or go on; the message says why."""
+
+
+@struct.dataclass
+class LearnerState:
+    """What a learner checkpoint holds: the train state and the turn being received."""
+
+    train: ts.TrainState
+    segment: it.Segment  # observations [H + 1, 1, ...], transitions [H, 1, ...]
+    held: jax.Array  # the last sequence number accepted, -1 for none
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerSettings:
+    checkpoint_every: int = 500  # accepted transitions between checkpoints (50 s at 10 Hz)
+    publish_every: float = 0.5  # wall seconds between parameter messages
+    keep_checkpoints: int = 2
+
+    def __post_init__(self):
+        if self.checkpoint_every < 1 or not self.publish_every > 0:
+            raise LearnerError("checkpoint_every must be >= 1 and publish_every positive")
+
+
+def check_method(config: it.IterationConfig) -> None:
+    """Refuse a method the robot cannot run: it needs pixels, no resets and no true reward."""
+    method = config.method_spec
+    if method.observation != "pixels" or method.resets != "none":
+        raise LearnerError(f"{method.name} needs {method.observation} observations or resets, which a robot lacks")
+    if any(role.extrinsic == "true" for role in method.roles):
+        raise LearnerError(f"{method.name} learns from the true reward, which a robot does not know")
+    if config.num_envs != 1 or config.handover_finger_reset:
+        raise LearnerError("a robot is one env, with no handover finger reset")
+
+
+def onboard_spec(image_size: int) -> dict:
+    """One step's on-board observation, as the actor sends it and the env observes it."""
+    return {
+        "pixels": jax.ShapeDtypeStruct((image_size, image_size, 3), jnp.uint8),
+        "claw_qpos": jax.ShapeDtypeStruct((dclaw.NUM_JOINTS,), jnp.float32),
+        "last_action": jax.ShapeDtypeStruct((dclaw.NUM_JOINTS,), jnp.float32),
+    }
+
+
+def transition_spec() -> dict:
+    return {
+        "action": jax.ShapeDtypeStruct((dclaw.NUM_JOINTS,), jnp.float32),
+        "seq": jax.ShapeDtypeStruct((), jnp.int32),
+    }
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Parts:
+    """The static pieces both ends build from one run config: networks, learner sizes, replay."""
+
+    config: RunConfig
+    learner: Config
+    networks: ts.Networks
+    replay: Replay
+    roles: tuple[str, ...]
+
+
+def make_parts(config: RunConfig) -> Parts:
+    c = config.iteration
+    check_method(c)
+    learner = it.learner_config(c, state_dim=0)  # a pixel method: no state observation
+    method = c.method_spec
+    networks = ts.make_networks(
+        learner, with_vice=method.uses_vice, with_rnd=method.uses_rnd, with_vae=method.encoder == "vae"
+    )
+    example_vae = jax.eval_shape(vae.init, networks.vae, jax.random.key(0)) if method.encoder == "vae" else None
+    one = jax.eval_shape(
+        lambda raw: it.learner_observation(c, networks, raw, example_vae),
+        jax.tree.map(lambda s: jax.ShapeDtypeStruct((1,) + s.shape, s.dtype), onboard_spec(c.image_size)),
+    )
+    replay = make_replay(
+        jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), one),
+        transition_spec(),
+        capacity=c.replay_capacity,
+        segment_length=c.turn_length,
+        num_envs=1,
+        num_seeds=1 if c.shared_replay or method.second is None else 2,
+    )
+    roles = tuple(name for name, _ in it.policy_roles(method))
+    return Parts(config, learner, networks, replay, roles)
+
+
+def acting_policy(parts: Parts, seq: int) -> str:
+    """Which policy acts on transition `seq`: the turns of H steps alternate, as in Algorithm 1."""
+    return parts.roles[(seq // parts.config.iteration.turn_length) % len(parts.roles)]
+
+
+def init_state(parts: Parts, key: jax.Array, vae_state) -> LearnerState:
+    c, method = parts.config.iteration, parts.config.iteration.method_spec
+    train = ts.make_train_state(
+        parts.networks,
+        parts.learner,
+        parts.replay,
+        key,
+        forward=it.policy_learners(method.forward),
+        perturb=None if method.second is None else it.policy_learners(method.second),
+        vae_state=vae_state,
+        shared_replay=c.shared_replay,
+    )
+    H = c.turn_length
+    observations = jax.tree.map(lambda s: jnp.zeros((H + 1, 1) + s.shape, s.dtype), parts.replay.observation_spec)
+    transitions = jax.tree.map(lambda s: jnp.zeros((H, 1) + s.shape, s.dtype), parts.replay.transition_spec)
+    return LearnerState(train, it.Segment(observations, transitions), jnp.int32(-1))
+
+
+def policy_parameters(state: LearnerState, roles: tuple[str, ...]) -> dict:
+    """What the actor needs to act, as host arrays: each policy's actor and critic parameters (the
+    critic holds the encoder `sac.act` reads) and the frozen VAE."""
+    policies = {
+        name: {
+            "actor_params": getattr(state.train, name).sac.actor_params,
+            "critic_params": getattr(state.train, name).sac.critic_params,
+        }
+        for name in roles
+    }
+    return serialization.to_state_dict(jax.device_get({"policies": policies, "vae": state.train.vae}))
+
+
+def accept(held: int, seq: int) -> str:
+    """What to do with transition `seq` when `held` is the last one taken: take, duplicate or gap."""
+    return "take" if seq == held + 1 else "duplicate" if seq <= held else "gap"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Programs:
+    """The learner's jitted steps over a `LearnerState`."""
+
+    record: object  # (state, obs, action, seq, step) -> state: the step into the turn in progress
+    end_turn: dict  # name -> (state, next_obs) -> state: the turn completed enters the replay
+    update: dict  # name -> state -> (state, metrics): K updates of that policy
+    classifiers: object  # (state, goals) -> (state, metrics): one step of every classifier
+
+
+def make_programs(parts: Parts) -> Programs:
+    c, networks, replay = parts.config.iteration, parts.networks, parts.replay
+    K = c.updates_per_step
+    policy_updates = {
+        name: ts.make_policy_update(networks, parts.learner, replay, weights)
+        for name, weights in it.reward_weights(c).items()
+    }
+    vice_update = None if networks.vice is None else vice.make_update(networks.vice, parts.learner)
+
+    def seen(state: LearnerState, raw: dict) -> dict:
+        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], raw)
+        return it.learner_observation(c, networks, batch, state.train.vae)
+
+    def record(state: LearnerState, raw: dict, action: jax.Array, seq: jax.Array, step: jax.Array) -> LearnerState:
+        segment = state.segment
+        item = {"action": action[None], "seq": seq[None]}
+        segment = it.Segment(
+            jax.tree.map(lambda b, x: b.at[step].set(x), segment.observations, seen(state, raw)),
+            jax.tree.map(lambda b, x: b.at[step].set(x), segment.transitions, item),
+        )
+        train = state.train.replace(env_steps=counters.add(state.train.env_steps, 1))
+        return state.replace(train=train, segment=segment, held=seq)
+
+    def end_turn(state: LearnerState, next_raw: dict, name: str) -> LearnerState:
+        observations = jax.tree.map(lambda b, x: b.at[-1].set(x), state.segment.observations, seen(state, next_raw))
+        owner = name if getattr(state.train, name).replay is not None else "forward"
+        policy = getattr(state.train, owner)
+        policy = policy.replace(replay=replay.add(policy.replay, observations, state.segment.transitions))
+        return state.replace(train=state.train.replace(**{owner: policy}))
+
+    def update(state: LearnerState, name: str) -> tuple[LearnerState, dict]:
+        train = state.train
+        key, key_update = jax.random.split(train.key)
+        buffer, policy = it.replay_of(train, name), getattr(train, name)
+
+        def one(learners, step_key):
+            return policy_updates[name](learners, step_key, replay_state=buffer)
+
+        learners, metrics = jax.lax.scan(one, policy.replace(replay=None), jax.random.split(key_update, K))
+        train = train.replace(
+            **{name: learners.replace(replay=policy.replay)}, key=key, grad_steps=counters.add(train.grad_steps, K)
+        )
+        return state.replace(train=train), jax.tree.map(lambda x: jnp.mean(x.astype(jnp.float32)), metrics)
+
+    def classifiers(state: LearnerState, goals: it.GoalExamples) -> tuple[LearnerState, dict]:
+        train, metrics = it.classifiers_step(c, networks, parts.learner, vice_update, replay, state.train, goals)
+        return state.replace(train=train), metrics
+
+    return Programs(
+        record=jax.jit(record, donate_argnums=0),
+        end_turn={name: jax.jit(functools.partial(end_turn, name=name), donate_argnums=0) for name in parts.roles},
+        update={name: jax.jit(functools.partial(update, name=name), donate_argnums=0) for name in parts.roles},
+        classifiers=jax.jit(classifiers, donate_argnums=0),
+    )
+
+
+def run_config_dict(config: RunConfig) -> dict:
+    return {"robot_learner": 1, **checkpoint.config_to_dict(config)}
+
+
+def initial_state(parts: Parts, run_dir: Path) -> LearnerState:
+    """The run's newest checkpoint, or a fresh state with the VAE pretrained as `experiments.train` does."""
+    config = parts.config
+    uses_vae = config.iteration.method_spec.encoder == "vae"
+    key = jax.random.key(config.seed)
+    if checkpoint.latest_step(run_dir) is None:
+        vae_state = sim_train.pretrained_vae(run_dir, config, parts) if uses_vae else None
+        return init_state(parts, key, vae_state)
+    fresh_vae = vae.init(parts.networks.vae, jax.random.key(0)) if uses_vae else None
+    like = jax.eval_shape(lambda: init_state(parts, key, fresh_vae))
+    try:
+        state, step = checkpoint.restore(run_dir, like, run_config_dict(config))
+    except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
+        raise LearnerError(str(error)) from error
+    logger.info("learner: resumed from checkpoint %d (last transition held: %d)", step, int(state.held))
+    return state
+
+
+class Learner:
+    """The learner's loop over a `LearnerLink`; `step` handles what arrived within a poll."""
+
+    def __init__(
+        self,
+        parts: Parts,
+        run_dir: Path,
+        goals: it.GoalExamples,
+        link: transport.LearnerLink,
+        settings: LearnerSettings = LearnerSettings(),
+    ):
+        self.parts, self.run_dir, self.goals, self.link, self.settings = parts, run_dir, goals, link, settings
+        self.programs = make_programs(parts)
+        self.state = initial_state(parts, run_dir)
+        self.held = self.saved = int(self.state.held)
+        self.incarnation = uuid.uuid4().hex
+        self.resends, self.duplicates, self.gaps, self.waiting = 0, 0, 0, False
+        self.last_publish = -np.inf
+        self.metrics: dict = {}
+
+    @property
+    def status(self) -> transport.LearnerStatus:
+        return transport.LearnerStatus(self.held, self.saved, self.incarnation, self.resends)
+
+    def publish(self) -> None:
+        self.link.publish(self.status, policy_parameters(self.state, self.parts.roles))
+        self.last_publish = time.monotonic()
+
+    def save(self) -> None:
+        if self.held == self.saved:
+            return
+        checkpoint.save(
+            self.run_dir,
+            self.held + 1,
+            self.state,
+            run_config_dict(self.parts.config),
+            keep=self.settings.keep_checkpoints,
+        )
+        self.saved = self.held
+
+    def take(self, message: dict) -> None:
+        """One transition in sequence: into the turn, K updates, and at the turn's end the replay
+        and the classifiers."""
+        c, seq = self.parts.config.iteration, int(message["seq"])
+        H, name = c.turn_length, acting_policy(self.parts, seq)
+        p = self.programs
+        self.state = p.record(self.state, message["obs"], message["action"], np.int32(seq), np.int32(seq % H))
+        self.held = seq
+        if int(it.replay_of(self.state.train, name).num_segments) > 0:
+            self.state, self.metrics = p.update[name](self.state)
+        if seq % H == H - 1:
+            self.state = p.end_turn[name](self.state, message["next_obs"])
+            last_of_cycle = name == self.parts.roles[-1]
+            if self.parts.networks.vice is not None and (c.vice_cadence == "turn" or last_of_cycle):
+                for _ in range(c.vice_steps):
+                    self.state, vice_metrics = p.classifiers(self.state, self.goals)
+                    self.metrics = {**self.metrics, **vice_metrics}
+        if (self.held + 1) % self.settings.checkpoint_every == 0:
+            self.save()
+
+    def step(self, timeout_ms: int = 50, limit: int = 64) -> None:
+        for message in self.link.receive(timeout_ms, limit):
+            verdict = accept(self.held, int(message["seq"]))
+            if verdict == "take":
+                self.take(message)
+                self.waiting = False
+            elif verdict == "duplicate":
+                self.duplicates += 1
+            else:
+                self.gaps += 1
+                if not self.waiting:  # one re-send request per gap, however many follow it in flight
+                    self.resends, self.waiting = self.resends + 1, True
+                    logger.info("learner: transition %d after %d; asking for a re-send", int(message["seq"]), self.held)
+                    self.publish()
+        if time.monotonic() - self.last_publish >= self.settings.publish_every:
+            self.publish()
+
+
+def run_learner(learner: Learner, env_steps: int, stop) -> None:
+    """Learn until `env_steps` transitions are held or `stop()`; a checkpoint is written either way."""
+    try:
+        while learner.held + 1 < env_steps and not stop():
+            learner.step()
+    finally:
+        learner.save()
+        logger.info(
+            "learner: holds transitions 0..%d (%d duplicates and %d out of order dropped, %d re-sends asked)",
+            learner.held,
+            learner.duplicates,
+            learner.gaps,
+            learner.resends,
+        )
