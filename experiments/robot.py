@@ -235,9 +235,11 @@ def main(argv=None) -> int:
             capture_goals(args)
             return 0
         config = run_config(args)
-        make_parts(config)  # refuses a method a robot cannot run
+        if args.twin is not None:
+            twin_config(args)  # a latency the twin's ticks cannot keep, before anything is built
         if args.goal_images is not None:
             goal_data.load_goal_images(args.goal_images, config.iteration.image_size)
+        make_parts(config)  # refuses a method a robot cannot run
         if args.role == "learner":
             learner_main(args, config)
             return 0

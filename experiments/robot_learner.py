@@ -122,8 +122,9 @@ def make_parts(config: RunConfig) -> Parts:
     )
     example_vae = jax.eval_shape(vae.init, networks.vae, jax.random.key(0)) if method.encoder == "vae" else None
     one = jax.eval_shape(
-        lambda raw: it.learner_observation(c, networks, raw, example_vae),
+        lambda raw, vae_state: it.learner_observation(c, networks, raw, vae_state),
         jax.tree.map(lambda s: jax.ShapeDtypeStruct((1,) + s.shape, s.dtype), onboard_spec(c.image_size)),
+        example_vae,
     )
     replay = make_replay(
         jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), one),

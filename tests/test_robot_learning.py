@@ -1,0 +1,138 @@
+"""The actor/learner split on the twin: the outbox and sequence rules, a learner killed and
+restarted under a running actor, and the CLI's refusals of bad input."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from envs.robot import SafeRobot, joint_limits, make_twin
+from experiments import robot
+from experiments.robot_actor import Actor
+from experiments.robot_learner import accept, initial_state, make_parts
+from r3l_jax import counters, transport
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_outbox_resends_from_a_rewind_and_forgets_what_is_saved():
+    outbox, sent = transport.Outbox(size=4), []
+    for seq in range(3):
+        outbox.add(seq, bytes([seq]))
+    assert outbox.flush(lambda m: sent.append(m[0]) or True) == 3
+    outbox.rewind(1)
+    outbox.flush(lambda m: sent.append(m[0]) or True)
+    assert sent == [0, 1, 2, 1, 2]
+    outbox.forget_through(1)
+    assert [seq for seq, _ in outbox.messages] == [2]
+    refused = outbox.flush(lambda m: False)
+    assert refused == 0
+    for seq in range(3, 8):
+        outbox.add(seq, bytes([seq]))
+    assert outbox.dropped == 2 and [seq for seq, _ in outbox.messages] == [4, 5, 6, 7]
+    with pytest.raises(ValueError, match="does not follow"):
+        outbox.add(9, b"")
+
+
+def test_the_learner_takes_only_the_next_sequence_number():
+    assert [accept(4, seq) for seq in (5, 4, 0, 6)] == ["take", "duplicate", "duplicate", "gap"]
+
+
+def _goal_folder(path: Path) -> Path:
+    path.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 255, (24, 24, 3), np.uint8)).save(path / f"goal_{i}.png")
+    return path
+
+
+def _learner(argv: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    return subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"], cwd=REPO, env=env)
+
+
+def _step_until(actor: Actor, done, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while not done():
+        assert time.monotonic() < deadline, "timed out"
+        if not actor.step():
+            time.sleep(0.05)
+        time.sleep(0.005)  # an unpaced twin would otherwise take a core from the learner
+
+
+def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
+    """Transitions 0..59 of the twin reach the learner's replay in order, each once, although
+    the learner is SIGKILLed mid-run (the actor acting on meanwhile) and started again."""
+    run, goals = tmp_path / "run", _goal_folder(tmp_path / "goals")
+    argv = ["--twin", "valve", "--profile", "smoke", "--out", str(run), "--goal-images", str(goals)]
+    argv += ["--env-steps", "60", "--checkpoint-every", "10"]
+    args = robot.parse_args(argv)
+    parts = make_parts(robot.run_config(args))
+    twin = make_twin("valve", speed=None, image_size=parts.config.iteration.image_size)
+    link = transport.ActorLink(*robot.endpoints(args))
+    actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
+    learner = _learner(argv)
+    try:
+        _step_until(actor, lambda: actor.status is not None and actor.status.saved >= 20, 180)
+        learner.send_signal(signal.SIGKILL)
+        learner.wait()
+        before = actor.steps
+        for _ in range(20):
+            assert actor.step()  # no learner: the actor acts on its last policy
+        assert actor.steps == before + 20
+        learner = _learner(argv)
+        _step_until(actor, lambda: learner.poll() is not None, 180)
+        assert learner.returncode == 0
+    finally:
+        if learner.poll() is None:
+            learner.kill()
+        link.close()
+    state = initial_state(parts, run)
+    assert int(state.held) == 59
+    assert counters.to_int(state.train.env_steps) == 60
+    replay = state.train.forward.replay
+    seqs = np.asarray(replay.transitions["seq"][: int(replay.num_segments)]).ravel()
+    assert seqs.tolist() == list(range(60))
+
+
+def _video(path: Path) -> Path:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    for _ in range(3):
+        writer.write(np.zeros((24, 32, 3), np.uint8))
+    writer.release()
+    return path
+
+
+@pytest.mark.parametrize(
+    "case, named",
+    [
+        ("latency", "action_latency=35 ms"),
+        ("empty_goals", "no goal images"),
+        ("camera", "cannot be opened"),
+        ("port", "/dev/no-such-port"),
+    ],
+)
+def test_bad_input_ends_in_one_line_before_the_robot_moves(tmp_path, capsys, case, named):
+    (tmp_path / "empty").mkdir()
+    out = ["--out", str(tmp_path / "run"), "--profile", "smoke"]
+    argv = {
+        "latency": ["--twin", "valve", "--latency-ms", "35"],
+        "empty_goals": ["--twin", "valve", "--goal-images", str(tmp_path / "empty")],
+        "camera": ["--dclaw", "/dev/ttyUSB0", "--camera", str(tmp_path / "none.avi"), "--goal-images", "x"],
+        "port": ["--dclaw", "/dev/no-such-port", "--camera", str(_video(tmp_path / "v.avi"))],
+    }[case]
+    if case in ("camera", "port"):
+        argv = [a if a != "x" else str(_goal_folder(tmp_path / "goals")) for a in argv]
+        argv += [] if "--goal-images" in argv else ["--goal-images", str(_goal_folder(tmp_path / "goals"))]
+    assert robot.main(argv + out) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if line.startswith("error:")]
+    assert errors == err[-1:] and named in errors[0], err
+    assert not (tmp_path / "run").exists()
