@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from envs import goals as goal_data
 from envs.robot import SafeRobot, joint_limits, make_twin
 from experiments import robot
 from experiments.robot_actor import Actor
@@ -53,8 +54,14 @@ def _goal_folder(path: Path) -> Path:
     return path
 
 
-def _learner(argv: list[str]) -> subprocess.Popen:
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+def _learner(argv: list[str], cache: Path) -> subprocess.Popen:
+    # The restarted learner reads the first one's compiled programs from the cache.
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "JAX_COMPILATION_CACHE_DIR": str(cache),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    }
     return subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"], cwd=REPO, env=env)
 
 
@@ -75,10 +82,23 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
     argv += ["--env-steps", "60", "--checkpoint-every", "10"]
     args = robot.parse_args(argv)
     parts = make_parts(robot.run_config(args))
-    twin = make_twin("valve", speed=None, image_size=parts.config.iteration.image_size)
+    size = parts.config.iteration.image_size
+    twin = make_twin("valve", speed=None, image_size=size)
+    # The VAE's images, as noise: what is tested is the transport, and making real ones takes a minute.
+    run.mkdir()
+    count, rng = parts.config.vae_images, np.random.default_rng(0)
+    goal_data.save_examples(
+        run / "vae_images.npz",
+        {
+            "pixels": rng.integers(0, 255, (count, size, size, 3), np.uint8),
+            "claw_qpos": np.zeros((count, 9), np.float32),
+            "last_action": np.zeros((count, 9), np.float32),
+            "state_obs": np.zeros((count, twin.env.state_obs_size), np.float32),
+        },
+    )
     link = transport.ActorLink(*robot.endpoints(args))
     actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
-    learner = _learner(argv)
+    learner = _learner(argv, tmp_path / "cache")
     try:
         _step_until(actor, lambda: actor.status is not None and actor.status.saved >= 20, 180)
         learner.send_signal(signal.SIGKILL)
@@ -87,7 +107,7 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
         for _ in range(20):
             assert actor.step()  # no learner: the actor acts on its last policy
         assert actor.steps == before + 20
-        learner = _learner(argv)
+        learner = _learner(argv, tmp_path / "cache")
         _step_until(actor, lambda: learner.poll() is not None, 180)
         assert learner.returncode == 0
     finally:
