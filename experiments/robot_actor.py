@@ -93,7 +93,8 @@ class Actor:
         self.obs: dict | None = None
         self.next_time = 0.0
 
-    def _receive(self) -> None:
+    def receive(self) -> None:
+        """Take the newest parameter message, if one came, and act on what it says of the learner."""
         message = self.link.latest()
         if message is None:
             return
@@ -114,7 +115,7 @@ class Actor:
 
     def step(self) -> bool:
         """One control step, or, before the first policy has arrived, a check for it; whether it acted."""
-        self._receive()
+        self.receive()
         if self.policies is None:
             return False
         clock = self.robot.clock

@@ -327,8 +327,12 @@ class Learner:
         if (self.held + 1) % self.settings.checkpoint_every == 0:
             self.save()
 
-    def step(self, timeout_ms: int = 50, limit: int = 64) -> None:
+    def step(self, until: int, timeout_ms: int = 50, limit: int = 64) -> None:
+        """Handle what arrives within `timeout_ms`, taking transitions up to number `until` - 1
+        (later ones come again from the actor's outbox, to a learner that goes on)."""
         for message in self.link.receive(timeout_ms, limit):
+            if self.held + 1 >= until:
+                break
             verdict = accept(self.held, int(message["seq"]))
             if verdict == "take":
                 self.take(message)
@@ -349,7 +353,7 @@ def run_learner(learner: Learner, env_steps: int, stop) -> None:
     """Learn until `env_steps` transitions are held or `stop()`; a checkpoint is written either way."""
     try:
         while learner.held + 1 < env_steps and not stop():
-            learner.step()
+            learner.step(until=env_steps)
     finally:
         learner.save()
         logger.info(

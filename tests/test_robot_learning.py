@@ -54,22 +54,16 @@ def _goal_folder(path: Path) -> Path:
     return path
 
 
-def _learner(argv: list[str], cache: Path) -> subprocess.Popen:
-    # The restarted learner reads the first one's compiled programs from the cache.
-    env = {
-        **os.environ,
-        "JAX_PLATFORMS": "cpu",
-        "JAX_COMPILATION_CACHE_DIR": str(cache),
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-    }
+def _learner(argv: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     return subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"], cwd=REPO, env=env)
 
 
-def _step_until(actor: Actor, done, seconds: float) -> None:
+def _step_until(actor: Actor, done, seconds: float, step: bool = True) -> None:
     deadline = time.monotonic() + seconds
     while not done():
         assert time.monotonic() < deadline, "timed out"
-        if not actor.step():
+        if not (step and actor.step()):
             time.sleep(0.05)
         time.sleep(0.005)  # an unpaced twin would otherwise take a core from the learner
 
@@ -98,16 +92,18 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
     )
     link = transport.ActorLink(*robot.endpoints(args))
     actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
-    learner = _learner(argv, tmp_path / "cache")
+    learner = _learner(argv)
     try:
-        _step_until(actor, lambda: actor.status is not None and actor.status.saved >= 20, 180)
+        _step_until(actor, lambda: actor.seq == 35, 180)
+        _step_until(actor, lambda: actor.receive() or actor.status.held == 34, 60, step=False)
+        # Killed holding 0..34, its checkpoint at 30: 30..34 must come again from the actor.
         learner.send_signal(signal.SIGKILL)
         learner.wait()
         before = actor.steps
         for _ in range(20):
             assert actor.step()  # no learner: the actor acts on its last policy
         assert actor.steps == before + 20
-        learner = _learner(argv, tmp_path / "cache")
+        learner = _learner(argv)
         _step_until(actor, lambda: learner.poll() is not None, 180)
         assert learner.returncode == 0
     finally:
