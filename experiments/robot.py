@@ -47,7 +47,7 @@ from envs.robot.protocol import PERIOD
 from experiments import train as sim_train
 from experiments.profiles import PROFILES, RunConfig, make_run_config
 from experiments.robot_actor import Actor, ActorSettings
-from experiments.robot_learner import Learner, LearnerError, LearnerSettings, make_parts, run_learner
+from experiments.robot_learner import Learner, LearnerError, LearnerSettings, Parts, make_parts, run_learner
 from r3l_jax import methods, transport
 from r3l_jax.run_log import show_messages
 
@@ -168,11 +168,11 @@ def capture_goals(args: argparse.Namespace) -> list[Path]:
     return paths
 
 
-def learner_main(args: argparse.Namespace, config: RunConfig) -> None:
+def learner_main(args: argparse.Namespace, parts: Parts) -> None:
+    config = parts.config
     photos = (
         None if args.goal_images is None else goal_data.load_goal_images(args.goal_images, config.iteration.image_size)
     )
-    parts = make_parts(config)
     sim_train.check_directory(args.out)
     stopped: list[int] = []
     for number in (signal.SIGINT, signal.SIGTERM):
@@ -188,9 +188,8 @@ def learner_main(args: argparse.Namespace, config: RunConfig) -> None:
             link.close()
 
 
-def actor_main(args: argparse.Namespace, config: RunConfig, robot, done=lambda: False) -> None:
+def actor_main(args: argparse.Namespace, parts: Parts, robot, done=lambda: False) -> None:
     """Act until `--actor-steps`, `done()`, or a stop parks the hand; the hand is parked at the end."""
-    parts = make_parts(config)
     hand = SafeRobot(robot, joint_limits(_model(args, robot)), SafetyConfig(stop_file=str(args.out / STOP_FILE)))
     watchdog = hand.start_watchdog(poll=PERIOD / 10)
     stop_on_signals(hand)
@@ -215,10 +214,10 @@ def _model(args: argparse.Namespace, robot):
     return robot.env.mj_model if args.twin is not None else envs.load(args.task, physics="c").mj_model
 
 
-def both_main(argv: list[str], args: argparse.Namespace, config: RunConfig, robot) -> int:
+def both_main(argv: list[str], args: argparse.Namespace, parts: Parts, robot) -> int:
     learner = subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"])
     try:
-        actor_main(args, config, robot, done=lambda: learner.poll() is not None)
+        actor_main(args, parts, robot, done=lambda: learner.poll() is not None)
     finally:
         if learner.poll() is None:
             learner.send_signal(signal.SIGTERM)  # it checkpoints and exits
@@ -239,15 +238,15 @@ def main(argv=None) -> int:
             twin_config(args)  # a latency the twin's ticks cannot keep, before anything is built
         if args.goal_images is not None:
             goal_data.load_goal_images(args.goal_images, config.iteration.image_size)
-        make_parts(config)  # refuses a method a robot cannot run
+        parts = make_parts(config)  # refuses a method a robot cannot run
         if args.role == "learner":
-            learner_main(args, config)
+            learner_main(args, parts)
             return 0
         robot = open_robot(args, config.iteration.image_size)
         if args.role == "actor":
-            actor_main(args, config, robot)
+            actor_main(args, parts, robot)
             return 0
-        return both_main(argv, args, config, robot)
+        return both_main(argv, args, parts, robot)
     except (RobotError, LearnerError, transport.TransportError, goal_data.GoalImageError, sim_train.RunError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
