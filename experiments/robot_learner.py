@@ -306,6 +306,9 @@ class Learner:
             keep=self.settings.keep_checkpoints,
         )
         self.saved = self.held
+        shown = {name: round(float(value), 4) for name, value in self.metrics.items()}
+        grad_steps = counters.to_int(self.state.train.grad_steps)
+        logger.info("learner: checkpoint at %d transitions, %d gradient steps; %s", self.held + 1, grad_steps, shown)
 
     def take(self, message: dict) -> None:
         """One transition in sequence: into the turn, K updates, and at the turn's end the replay
@@ -316,14 +319,15 @@ class Learner:
         self.state = p.record(self.state, message["obs"], message["action"], np.int32(seq), np.int32(seq % H))
         self.held = seq
         if int(it.replay_of(self.state.train, name).num_segments) > 0:
-            self.state, self.metrics = p.update[name](self.state)
+            self.state, metrics = p.update[name](self.state)
+            self.metrics.update({f"{name}/{key}": value for key, value in metrics.items()})
         if seq % H == H - 1:
             self.state = p.end_turn[name](self.state, message["next_obs"])
             last_of_cycle = name == self.parts.roles[-1]
             if self.parts.networks.vice is not None and (c.vice_cadence == "turn" or last_of_cycle):
                 for _ in range(c.vice_steps):
                     self.state, vice_metrics = p.classifiers(self.state, self.goals)
-                    self.metrics = {**self.metrics, **vice_metrics}
+                    self.metrics.update(vice_metrics)
         if (self.held + 1) % self.settings.checkpoint_every == 0:
             self.save()
 

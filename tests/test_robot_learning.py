@@ -42,6 +42,31 @@ def test_outbox_resends_from_a_rewind_and_forgets_what_is_saved():
         outbox.add(9, b"")
 
 
+def test_transitions_arrive_in_order_and_the_newest_parameters_come_back(tmp_path):
+    ends = (f"ipc://{tmp_path}/transitions", f"ipc://{tmp_path}/params")
+    learner, actor = transport.LearnerLink(*ends), transport.ActorLink(*ends)
+    try:
+        outbox, obs = transport.Outbox(size=500), {"pixels": np.zeros((4, 4, 3), np.uint8)}
+        for seq in range(300):
+            outbox.add(seq, transport.transition_message(seq, obs, np.full(9, seq, np.float32), obs))
+        deadline, received = time.monotonic() + 30, []
+        while len(received) < 300 and time.monotonic() < deadline:
+            outbox.flush(actor.send)
+            received += learner.receive(timeout_ms=50, limit=100)
+        assert [int(m["seq"]) for m in received] == list(range(300))
+        assert all(np.all(m["action"] == m["seq"]) for m in received)
+        message, version = None, 0
+        while message is None and version < 100:  # a subscriber sees what is published once it has joined
+            learner.publish(transport.LearnerStatus(299, 99, "a", version), {"w": np.float32(version)})
+            time.sleep(0.05)
+            message, version = actor.latest(), version + 1
+        status, parameters = message
+        assert status.held == 299 and float(parameters["w"]) == status.resends
+    finally:
+        actor.close()
+        learner.close()
+
+
 def test_the_learner_takes_only_the_next_sequence_number():
     assert [accept(4, seq) for seq in (5, 4, 0, 6)] == ["take", "duplicate", "duplicate", "gap"]
 
