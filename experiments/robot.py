@@ -53,8 +53,8 @@ from r3l_jax.run_log import show_messages
 
 logger = logging.getLogger("r3l_jax")
 STOP_FILE = "STOP"
-# Goal photos are saved larger than any image size, so one folder serves every profile.
-CAPTURE_SIZE = 128
+# Goal photos are saved at the largest image size, so one folder serves every profile.
+CAPTURE_SIZE = 64
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -149,7 +149,8 @@ def capture_goals(args: argparse.Namespace) -> list[Path]:
     folder = Path(args.goal_images)
     folder.mkdir(parents=True, exist_ok=True)
     if args.twin is not None:
-        twin = make_twin(args.twin, twin_config(args), speed=args.speed, image_size=CAPTURE_SIZE)
+        # Unpaced: a photo needs no clock, and the twin's start is all it shows.
+        twin = make_twin(args.twin, twin_config(args), speed=None, image_size=CAPTURE_SIZE)
         grab, close = twin.grab_frame, twin.close
     else:
         camera = OpenCVCamera(camera_source(args.camera), CAPTURE_SIZE, args.crop)

@@ -177,3 +177,10 @@ def test_bad_input_ends_in_one_line_before_the_robot_moves(tmp_path, capsys, cas
     errors = [line for line in err if line.startswith("error:")]
     assert errors == err[-1:] and named in errors[0], err
     assert not (tmp_path / "run").exists()
+
+
+def test_captured_goal_photos_load_as_goal_images(tmp_path):
+    folder = tmp_path / "goals"
+    argv = ["--twin", "valve", "--capture-goals", "2", "--capture-every", "0", "--goal-images", str(folder)]
+    assert robot.main(argv) == 0
+    assert goal_data.load_goal_images(folder, 16).shape == (2, 16, 16, 3)
