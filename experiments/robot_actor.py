@@ -44,10 +44,9 @@ def observe(robot: Robot, last_action: np.ndarray, last_frame: np.ndarray) -> di
     }
 
 
-def parameter_templates(parts: Parts) -> dict:
-    """The structure the learner's parameter messages restore into."""
+def parameter_templates(parts: Parts, agent: sac.SACState) -> dict:
+    """The structure the learner's parameter messages restore into; `agent` is any SAC state."""
     key = jax.random.key(0)
-    agent = sac.init(parts.networks.sac, parts.learner, key)
     policies = {
         name: {"actor_params": agent.actor_params, "critic_params": agent.critic_params} for name in parts.roles
     }
@@ -81,8 +80,9 @@ class Actor:
         self, parts: Parts, hand: SafeRobot, link: transport.ActorLink, settings: ActorSettings = ActorSettings()
     ):
         self.parts, self.hand, self.robot, self.link = parts, hand, hand.robot, link
-        self.templates = parameter_templates(parts)
+        # What the messages leave out (target critics, optimizer states) `sac.act` never reads.
         self.agent_template = sac.init(parts.networks.sac, parts.learner, jax.random.key(0))
+        self.templates = parameter_templates(parts, self.agent_template)
         self.act = make_act(parts)
         self.outbox = transport.Outbox(settings.outbox)
         self.key = jax.random.key(settings.seed)
