@@ -155,6 +155,7 @@ def _video(path: Path) -> Path:
     "case, named",
     [
         ("latency", "action_latency=35 ms"),
+        ("speed", "twin speed 10000"),
         ("empty_goals", "no goal images"),
         ("camera", "cannot be opened"),
         ("port", "/dev/no-such-port"),
@@ -165,6 +166,7 @@ def test_bad_input_ends_in_one_line_before_the_robot_moves(tmp_path, capsys, cas
     out = ["--out", str(tmp_path / "run"), "--profile", "smoke"]
     argv = {
         "latency": ["--twin", "valve", "--latency-ms", "35"],
+        "speed": ["--twin", "valve", "--speed", "10000"],
         "empty_goals": ["--twin", "valve", "--goal-images", str(tmp_path / "empty")],
         "camera": ["--dclaw", "/dev/ttyUSB0", "--camera", str(tmp_path / "none.avi"), "--goal-images", "x"],
         "port": ["--dclaw", "/dev/no-such-port", "--camera", str(_video(tmp_path / "v.avi"))],
