@@ -47,7 +47,15 @@ from envs.robot.protocol import PERIOD
 from experiments import train as sim_train
 from experiments.profiles import PROFILES, RunConfig, make_run_config
 from experiments.robot_actor import Actor, ActorSettings
-from experiments.robot_learner import Learner, LearnerError, LearnerSettings, Parts, make_parts, run_learner
+from experiments.robot_learner import (
+    Learner,
+    LearnerError,
+    LearnerSettings,
+    Parts,
+    check_method,
+    make_parts,
+    run_learner,
+)
 from r3l_jax import methods, transport
 from r3l_jax.run_log import show_messages
 
@@ -239,11 +247,12 @@ def main(argv=None) -> int:
             twin_config(args)  # a latency the twin's ticks cannot keep, before anything is built
         if args.goal_images is not None:
             goal_data.load_goal_images(args.goal_images, config.iteration.image_size)
-        parts = make_parts(config)  # refuses a method a robot cannot run
+        check_method(config.iteration)
         if args.role == "learner":
-            learner_main(args, parts)
+            learner_main(args, make_parts(config))
             return 0
         robot = open_robot(args, config.iteration.image_size)
+        parts = make_parts(config)
         if args.role == "actor":
             actor_main(args, parts, robot)
             return 0

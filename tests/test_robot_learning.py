@@ -176,8 +176,7 @@ def test_bad_input_ends_in_one_line_before_the_robot_moves(tmp_path, capsys, cas
         argv += [] if "--goal-images" in argv else ["--goal-images", str(_goal_folder(tmp_path / "goals"))]
     assert robot.main(argv + out) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    errors = [line for line in err if line.startswith("error:")]
-    assert errors == err[-1:] and named in errors[0], err
+    assert len(err) == 1 and err[0].startswith("error:") and named in err[0], err
     assert not (tmp_path / "run").exists()
 
 
