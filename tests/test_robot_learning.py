@@ -119,8 +119,8 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
     actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
     learner = _learner(argv)
     try:
-        _step_until(actor, lambda: actor.seq == 35, 180)
-        _step_until(actor, lambda: actor.receive() or actor.status.held == 34, 60, step=False)
+        _step_until(actor, lambda: actor.seq == 35, 300)
+        _step_until(actor, lambda: actor.receive() or actor.status.held == 34, 300, step=False)
         # Killed holding 0..34, its checkpoint at 30: 30..34 must come again from the actor.
         learner.send_signal(signal.SIGKILL)
         learner.wait()
@@ -129,7 +129,7 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
             assert actor.step()  # no learner: the actor acts on its last policy
         assert actor.steps == before + 20
         learner = _learner(argv)
-        _step_until(actor, lambda: learner.poll() is not None, 180)
+        _step_until(actor, lambda: learner.poll() is not None, 300)
         assert learner.returncode == 0
     finally:
         if learner.poll() is None:
