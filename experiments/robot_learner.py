@@ -40,7 +40,7 @@ from flax import serialization, struct
 
 from envs import dclaw
 from experiments import train as sim_train
-from experiments.profiles import RunConfig
+from experiments.profiles import RESUMABLE_CHANGES, RunConfig
 from r3l_jax import checkpoint, counters, transport, vae, vice
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
@@ -260,7 +260,8 @@ def initial_state(parts: Parts, run_dir: Path) -> LearnerState:
     fresh_vae = vae.init(parts.networks.vae, jax.random.key(0)) if uses_vae else None
     like = jax.eval_shape(lambda: init_state(parts, key, fresh_vae))
     try:
-        state, step = checkpoint.restore(run_dir, like, run_config_dict(config))
+        # A resumed run may change its length (`--env-steps`), as a simulated one may.
+        state, step = checkpoint.restore(run_dir, like, run_config_dict(config), ignore=RESUMABLE_CHANGES)
     except (checkpoint.CheckpointMismatch, checkpoint.CheckpointError) as error:
         raise LearnerError(str(error)) from error
     logger.info("learner: resumed from checkpoint %d (last transition held: %d)", step, int(state.held))
