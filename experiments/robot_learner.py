@@ -256,7 +256,9 @@ def initial_state(parts: Parts, run_dir: Path) -> LearnerState:
     key = jax.random.key(config.seed)
     if checkpoint.latest_step(run_dir) is None:
         vae_state = sim_train.pretrained_vae(run_dir, config, parts) if uses_vae else None
-        return init_state(parts, key, vae_state)
+        # Placed on the device as a restored state is, so both compile to the same programs: with
+        # XLA's persistent cache on, a learner started again compiles nothing.
+        return jax.device_put(init_state(parts, key, vae_state), jax.devices()[0])
     fresh_vae = vae.init(parts.networks.vae, jax.random.key(0)) if uses_vae else None
     like = jax.eval_shape(lambda: init_state(parts, key, fresh_vae))
     try:
