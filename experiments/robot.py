@@ -188,7 +188,7 @@ def learner_main(args: argparse.Namespace, parts: Parts) -> None:
         signal.signal(number, lambda signum, _frame: stopped.append(signum))
     with sim_train.held(args.out):
         resumed = any((args.out / "checkpoints").glob("[0-9]*"))
-        goals = sim_train.goal_examples(args.out, config, photos, resumed)
+        goals = sim_train.goal_examples(args.out, config, photos, resumed, progress=False)
         link = transport.LearnerLink(*endpoints(args))
         try:
             learner = Learner(parts, args.out, goals, link, LearnerSettings(checkpoint_every=args.checkpoint_every))

@@ -255,7 +255,7 @@ def initial_state(parts: Parts, run_dir: Path) -> LearnerState:
     uses_vae = config.iteration.method_spec.encoder == "vae"
     key = jax.random.key(config.seed)
     if checkpoint.latest_step(run_dir) is None:
-        vae_state = sim_train.pretrained_vae(run_dir, config, parts) if uses_vae else None
+        vae_state = sim_train.pretrained_vae(run_dir, config, parts, progress=False) if uses_vae else None
         # Placed on the device as a restored state is, so both compile to the same programs: with
         # XLA's persistent cache on, a learner started again compiles nothing.
         return jax.device_put(init_state(parts, key, vae_state), jax.devices()[0])
