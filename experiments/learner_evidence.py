@@ -230,7 +230,6 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
         r2 = vae.linear_probe_r2(train_latents, train_targets, test_latents, test_targets)
         # Far above the held-out R^2, the latent codes the training images' poses but not a new image's.
         train_r2 = vae.linear_probe_r2(train_latents, train_targets, train_latents, train_targets)
-        shape_r2 = vae.linear_probe_r2(train_latents, threefold(train_labels), test_latents, threefold(test_labels))
         neighbour_r2 = vae.nearest_neighbour_r2(train_latents, train_targets, test_latents, test_targets)
         loss = history["vae/loss"]
         results[f"beta={beta:g}"] = {
@@ -242,10 +241,12 @@ def vae_evidence(config: Config, source, task: str, key: jax.Array, steps: int, 
             "held_out_r2": [float(x) for x in r2],
             "training_images_r2": [float(x) for x in train_r2],
             "passed": bool(np.all(r2 >= 0.8)),
-            "held_out_r2_cos_sin_3_angle": [float(x) for x in shape_r2],
             "nearest_neighbour_held_out_r2": [float(x) for x in neighbour_r2],
             "train_seconds_with_compile": train_seconds,
         }
+        if "angle" in names:
+            shape_r2 = vae.linear_probe_r2(train_latents, threefold(train_labels), test_latents, threefold(test_labels))
+            results[f"beta={beta:g}"]["held_out_r2_cos_sin_3_angle"] = [float(x) for x in shape_r2]
     return results
 
 
