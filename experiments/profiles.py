@@ -22,6 +22,13 @@ Profiles:
   Budgets: the valve's 150 K env steps per seed are where R3L meets the valve claim (within 15
   degrees from at least 7 of the 8 starts, on average over seeds) at each of its last three
   evaluations, in the same results.
+  The beads' VAE trains at Adam 1e-3 instead of the authors' 1e-4: in its 2,000 steps the slower
+  rate leaves the beads' offsets weakly in the latent (held-out linear R^2 0.48-0.62, against
+  0.94-0.95 from the pixels), 1e-3 holds them better (linear 0.59-0.79, nearest-neighbour
+  0.86-0.92; `experiments/results/vae_probe_beads_cpu_2core.md`), and R3L then solves 2-3 of the 8
+  starts from 20 K env steps on where it solved almost none
+  (`experiments/results/beads_r3l_vae_lr1e-3_cpu_2core/`). The valve and the free object keep
+  1e-4, the rate their runs were measured at.
   The beads' 15 K and the free object's 30 K are still the budgets cut to the time that the
   valve's sweep of five methods and 10 seeds took before the options
   (`experiments/results/valve_cpu_2core/`), at which no method learns.
@@ -38,6 +45,8 @@ from r3l_jax.iteration import IterationConfig, default_learner
 PROFILES = ("paper", "cpu", "smoke")
 EVALUATIONS_PER_RUN = 20
 CPU_IMAGE_SIZE = 16  # the valve's angle, each bead and the object's pose stay legible (envs.show)
+# Adam's rate for each task's VAE in the `cpu` profile's 2,000 pretraining steps (module docstring).
+CPU_VAE_LEARNING_RATES = {"valve": 1e-4, "beads": 1e-3, "free_object": 1e-4}
 
 
 # How long a run lasts and how often it evaluates and saves: none of them changes a training
@@ -106,7 +115,13 @@ def _cpu_learner(task: str) -> Config:
         ),
         vice=dataclasses.replace(base.vice, conv_filters=convs, hidden=(128,), batch_size=64),
         rnd=dataclasses.replace(base.rnd, conv_filters=convs, hidden=(128,), embedding_dim=64),
-        vae=dataclasses.replace(base.vae, conv_filters=(32, 32, 32), deconv_filters=(32, 32, 32), batch_size=128),
+        vae=dataclasses.replace(
+            base.vae,
+            conv_filters=(32, 32, 32),
+            deconv_filters=(32, 32, 32),
+            batch_size=128,
+            learning_rate=CPU_VAE_LEARNING_RATES[task],
+        ),
     )
 
 
