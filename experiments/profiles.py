@@ -25,8 +25,8 @@ Profiles:
   The beads' VAE trains at Adam 1e-3 instead of the authors' 1e-4: in its 2,000 steps the slower
   rate leaves the beads' offsets weakly in the latent (held-out linear R^2 0.48-0.62, against
   0.94-0.95 from the pixels), 1e-3 holds them better (linear 0.59-0.79, nearest-neighbour
-  0.86-0.92; `experiments/results/vae_probe_beads_cpu_2core.md`), and R3L then solves 2-3 of the 8
-  starts from 20 K env steps on where it solved almost none
+  0.86-0.92; `experiments/results/vae_probe_beads_cpu_2core.md`), and R3L then learns the beads:
+  5.3 of the 8 starts solved at 150 K env steps (6.0 at 130 K) against 1.0 with the 1e-4 VAE
   (`experiments/results/beads_r3l_vae_lr1e-3_cpu_2core/`). The valve and the free object keep
   1e-4, the rate their runs were measured at.
   The beads' 15 K and the free object's 30 K are still the budgets cut to the time that the
