@@ -35,6 +35,7 @@ import jax
 
 import envs
 from experiments import figures, train
+from experiments.figures.runs import reset_state_count, reset_state_dir
 from experiments.profiles import PROFILES, RunConfig, estimated_rate
 from r3l_jax import checkpoint, methods, sharding
 from r3l_jax.run_log import named_in_errors, replace_file, show_messages
@@ -66,7 +67,7 @@ class PlannedRun(NamedTuple):
 def reset_goals_to_run(task: str, method: str) -> list[int | None]:
     """Every reset state of the task for a reset controller where it has several (the paper averages the
     free object's three), else [None]: one run, toward reset state 0 where the method has one."""
-    count = figures.reset_state_count(task, method)
+    count = reset_state_count(task, method)
     return list(range(count)) if count > 1 else [None]
 
 
@@ -83,7 +84,7 @@ def run_directory(out: Path, run: PlannedRun) -> Path:
     run directory that resumes by itself. A task with one reset state keeps `<task>/<method>/`, so
     sweeps written before still resume and draw."""
     method_dir = out / run.task / run.method
-    return method_dir if run.reset_goal is None else method_dir / figures.reset_state_dir(run.reset_goal)
+    return method_dir if run.reset_goal is None else method_dir / reset_state_dir(run.reset_goal)
 
 
 def run_name(run: PlannedRun) -> str:
@@ -96,7 +97,7 @@ def check_reset_state_layout(out: Path, runs: list[PlannedRun]) -> None:
     for run in runs:
         method_dir = out / run.task / run.method
         if run.reset_goal is not None and (method_dir / train.CONFIG_FILE).exists():
-            moved = method_dir / figures.reset_state_dir(0)
+            moved = method_dir / reset_state_dir(0)
             raise train.RunError(
                 f"{method_dir} holds a run of one reset state, as sweeps wrote before they ran every reset state "
                 f"of {run.task}; to go on with it, move it to {moved}/ (`mv {method_dir} {method_dir}.old && "

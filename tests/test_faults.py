@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 from test_figures import SEEDS, decaying, write_run
 from test_train import ROOT
 
@@ -173,11 +174,13 @@ def test_a_full_disk_while_drawing_a_sweeps_figures_names_them(tmp_path, monkeyp
     argv = ["--seeds", str(SEEDS), "--tasks", "valve", "--methods", "r3l", "--profile", "smoke", "--out", str(out)]
     argv += ["--resume", "--no-progress"]
 
-    def save_on_a_full_disk(figure, path):
-        with open("/dev/full", "wb") as full:
-            figure.savefig(full, format="png")
+    savefig = Figure.savefig
 
-    monkeypatch.setattr(figures, "save", save_on_a_full_disk)
+    def savefig_on_a_full_disk(figure, path, **kwargs):
+        with open("/dev/full", "wb") as full:
+            savefig(figure, full, format="png", **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig_on_a_full_disk)
     assert sweep.main(argv) == 1
     assert only_error(capsys) == f"error: {out / figures.DEFAULT_OUT}: {FULL}"
     assert sorted(p.name for p in out.iterdir()) == [sweep.SWEEP_FILE, "valve"]

@@ -11,7 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import figures, train
+from experiments import train
+from experiments.figures import __main__ as figures_cli
+from experiments.figures import write_figures
+from experiments.figures.drawing import method_colour
+from experiments.figures.fig4 import FIG4_THRESHOLD, fig4_cells
+from experiments.figures.fig5 import choose_fig5_method
+from experiments.figures.runs import SMOOTHING_WINDOW, Run, Series, bootstrap_ci, steps_to_threshold
 from r3l_jax import methods
 from r3l_jax.run_log import MetricsWriter
 
@@ -29,7 +35,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 def test_bootstrap_ci_covers_the_true_mean_about_95_percent_of_the_time():
     # 400 independent experiments of 30 seeds each, one per column: one vectorised call.
     values = np.random.default_rng(0).normal(3.0, 2.0, size=(30, 400))
-    mean, low, high = figures.bootstrap_ci(values, resamples=2000, rng=1)
+    mean, low, high = bootstrap_ci(values, resamples=2000, rng=1)
     assert mean.shape == low.shape == high.shape == (400,)
     np.testing.assert_allclose(mean, values.mean(axis=0))
     assert np.all(low <= mean) and np.all(mean <= high)
@@ -41,24 +47,24 @@ def test_bootstrap_ci_width_scales_like_one_over_sqrt_n():
     rng = np.random.default_rng(2)
     widths = {}
     for n in (16, 64):
-        _, low, high = figures.bootstrap_ci(rng.normal(0.0, 1.0, size=(n, 300)), resamples=2000, rng=3)
+        _, low, high = bootstrap_ci(rng.normal(0.0, 1.0, size=(n, 300)), resamples=2000, rng=3)
         widths[n] = np.mean(high - low)
     assert widths[16] / widths[64] == pytest.approx(2.0, rel=0.1)
     assert widths[64] == pytest.approx(2 * 1.96 / np.sqrt(64), rel=0.1)
 
 
 def test_bootstrap_ci_one_seed_scalars_and_determinism():
-    mean, low, high = figures.bootstrap_ci(np.array([[0.5, 0.7, 0.9]]))
+    mean, low, high = bootstrap_ci(np.array([[0.5, 0.7, 0.9]]))
     np.testing.assert_array_equal(low, mean)
     np.testing.assert_array_equal(high, mean)
     samples = np.array([0.1, 0.4, 0.2, 0.9, 0.3])
-    first, second = figures.bootstrap_ci(samples, rng=7), figures.bootstrap_ci(samples, rng=7)
+    first, second = bootstrap_ci(samples, rng=7), bootstrap_ci(samples, rng=7)
     assert first == second and np.ndim(first[0]) == 0
     assert first[0] == pytest.approx(samples.mean())
-    _, narrow_low, narrow_high = figures.bootstrap_ci(samples, confidence=0.5, rng=7)
+    _, narrow_low, narrow_high = bootstrap_ci(samples, confidence=0.5, rng=7)
     assert first[1] < narrow_low <= narrow_high < first[2]
     with pytest.raises(ValueError):
-        figures.bootstrap_ci(np.zeros((0, 3)))
+        bootstrap_ci(np.zeros((0, 3)))
 
 
 # ------------------------------------------------------------------------------------------- Fig. 4
@@ -68,25 +74,25 @@ def test_steps_to_threshold_needs_a_whole_window_below():
     steps = np.arange(1, 41) * CYCLE
     measure = np.where(steps < 1000, 5.0, 0.05)
     # The first window of 10 records all at or after step 1000 ends 9 records later.
-    assert figures.steps_to_threshold(steps, measure, 0.15, 10) == 1000 + 9 * CYCLE
+    assert steps_to_threshold(steps, measure, 0.15, 10) == 1000 + 9 * CYCLE
     dip = np.full(40, 1.0)
     dip[5:8] = 0.0  # a dip shorter than the window does not count
-    assert figures.steps_to_threshold(steps, dip, 0.15, 10) is None
-    assert figures.steps_to_threshold(steps[:5], np.zeros(5), 0.15, 10) is None
-    assert figures.steps_to_threshold(steps, np.full(40, 0.5), 0.5, 10) is None  # strictly below
+    assert steps_to_threshold(steps, dip, 0.15, 10) is None
+    assert steps_to_threshold(steps[:5], np.zeros(5), 0.15, 10) is None
+    assert steps_to_threshold(steps, np.full(40, 0.5), 0.5, 10) is None  # strictly below
 
 
 def test_fig4_cells_outcomes():
     def run(method, measure):
-        series = figures.Series(np.arange(1, 21) * CYCLE, np.tile(measure, (SEEDS, 1)))
-        empty = figures.Series(np.zeros(0, np.int64), np.zeros((SEEDS, 0)))
-        return figures.Run("free_object", method, Path(method), True, 1000, empty, empty, series)
+        series = Series(np.arange(1, 21) * CYCLE, np.tile(measure, (SEEDS, 1)))
+        empty = Series(np.zeros(0, np.int64), np.zeros((SEEDS, 0)))
+        return Run("free_object", method, Path(method), True, 1000, empty, empty, series)
 
     runs = {
         "sac_state_true_resets": run("sac_state_true_resets", np.r_[np.ones(5), np.zeros(15)]),
         "sac_pixels_vice_reset_free": run("sac_pixels_vice_reset_free", np.full(20, 0.5)),
     }
-    cells = {cell.method: cell for cell in figures.fig4_cells(runs)}
+    cells = {cell.method: cell for cell in fig4_cells(runs)}
     assert cells["sac_state_true_resets"].lowest == 0.0
     assert cells["sac_pixels_vice_reset_free"].lowest == 0.5
     assert cells["sac_pixels_true_resets"].lowest is None
@@ -98,16 +104,16 @@ def test_fig4_cells_outcomes():
 
 
 def test_fig5_method_choice():
-    assert figures.choose_fig5_method({"r3l", "vice", "vice_vae"}, "vice") == "vice"
-    assert figures.choose_fig5_method({"r3l", "vice_vae"}, "vice") == "vice_vae"
-    assert figures.choose_fig5_method({"r3l", "reset_controller_vae"}, "vice") is None
-    assert figures.choose_fig5_method({"r3l"}, "r3l") == "r3l"
+    assert choose_fig5_method({"r3l", "vice", "vice_vae"}, "vice") == "vice"
+    assert choose_fig5_method({"r3l", "vice_vae"}, "vice") == "vice_vae"
+    assert choose_fig5_method({"r3l", "reset_controller_vae"}, "vice") is None
+    assert choose_fig5_method({"r3l"}, "r3l") == "r3l"
 
 
 def test_every_method_has_its_own_colour():
-    colours = [figures.method_colour(name) for name in methods.METHODS]
+    colours = [method_colour(name) for name in methods.METHODS]
     assert len(set(colours)) == len(colours)
-    assert figures.method_colour("something_new") == figures.method_colour("something_new")
+    assert method_colour("something_new") == method_colour("something_new")
 
 
 # ------------------------------------------------------------------------------------- synthetic sweep
@@ -162,7 +168,7 @@ def sweep(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def drawn(sweep) -> list[Path]:
-    return figures.write_figures(sweep)
+    return write_figures(sweep)
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -230,7 +236,7 @@ def test_fig4_outputs(sweep, drawn):
     assert rows["sac_state_true_reset_free"]["complete"] == "0"
     assert rows["sac_pixels_true_resets"]["outcome"] == "no run"
     assert rows["sac_pixels_true_resets"]["lowest_training_measure"] == ""
-    assert float(rows["sac_pixels_vice_reset_free"]["lowest_training_measure"]) > figures.FIG4_THRESHOLD
+    assert float(rows["sac_pixels_vice_reset_free"]["lowest_training_measure"]) > FIG4_THRESHOLD
     table = (sweep / "figures/fig4_free_object.md").read_text()
     assert "1,450" in table and "not reached (incomplete)" in table and "no run" in table
 
@@ -240,7 +246,7 @@ def test_fig5_outputs(sweep, drawn):
     assert {r["method"] for r in rows} == {"vice"} and {r["measure"] for r in rows} == {"training", "evaluation"}
     training = [int(r["step"]) for r in rows if r["measure"] == "training"]
     # Trailing windows of 10 records of 50 env steps: the first ends at step 500.
-    assert training[0] == figures.SMOOTHING_WINDOW * CYCLE and training[-1] == 2000
+    assert training[0] == SMOOTHING_WINDOW * CYCLE and training[-1] == 2000
 
 
 def test_summary_links_every_file(sweep, drawn):
@@ -252,7 +258,7 @@ def test_summary_links_every_file(sweep, drawn):
 
 
 def test_out_dir_takes_everything(sweep, tmp_path):
-    written = figures.write_figures(sweep, tmp_path / "elsewhere")
+    written = write_figures(sweep, tmp_path / "elsewhere")
     assert written[-1] == tmp_path / "elsewhere" / "summary.md"
     assert "![Fig. 7, all tasks](fig7.png)" in written[-1].read_text()
 
@@ -275,7 +281,7 @@ def test_reset_controller_is_one_method_over_seeds_of_every_reset_state(tmp_path
     for goal, end in enumerate((0.3, 0.5, 0.7)):  # a reset state each, apart enough that pooling shows
         write_run(sweep / RESET_CONTROLLER / f"reset_goal_{goal}", decaying(1, 0.1), decaying(1.0, end), 1000)
     write_run(sweep / "valve/reset_controller_vae", decaying(2, 0.1), decaying(2.0, 0.5), 1000)  # one reset state
-    figures.write_figures(sweep)
+    write_figures(sweep)
 
     samples = np.concatenate([final_evaluations(sweep / RESET_CONTROLLER / f"reset_goal_{g}") for g in range(3)])
     rows = read_csv(sweep / "figures/fig7_free_object.csv")
@@ -297,7 +303,7 @@ def test_reset_states_run_to_different_lengths_or_not_at_all(tmp_path):
     sweep = tmp_path / "reset"
     write_run(sweep / RESET_CONTROLLER / "reset_goal_0", decaying(1, 0.1), decaying(1.0, 0.3), 2000)
     write_run(sweep / RESET_CONTROLLER / "reset_goal_2", decaying(1, 0.1), decaying(1.0, 0.7), 1000, complete=False)
-    figures.write_figures(sweep)  # reset state 1 has not started
+    write_figures(sweep)  # reset state 1 has not started
 
     rows = read_csv(sweep / "figures/fig7_free_object.csv")
     assert int(rows[-1]["step"]) == 1000 and rows[-1]["n_seeds"] == str(2 * SEEDS)
@@ -312,7 +318,7 @@ def test_reset_states_run_to_different_lengths_or_not_at_all(tmp_path):
 def test_a_run_in_the_free_objects_method_directory_is_one_of_three_reset_states(tmp_path):
     sweep = tmp_path / "before"  # as sweeps wrote it before they ran every reset state
     write_run(sweep / RESET_CONTROLLER, decaying(1, 0.1), decaying(1.0, 0.3), 500)
-    figures.write_figures(sweep)
+    write_figures(sweep)
     assert "Reset Controller + VAE (1 of 3 reset states) (incomplete)" in (sweep / "figures/fig7_final.md").read_text()
 
 
@@ -329,7 +335,7 @@ def test_reset_states_it_cannot_place_one_message_nothing_written(tmp_path, caps
     for run_dir in layout:
         write_run(sweep / run_dir, decaying(1, 0.1), decaying(1.0, 0.3), 500)
     before = sorted(tmp_path.rglob("*"))
-    assert figures.main([str(sweep)]) == 1
+    assert figures_cli.main([str(sweep)]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1
     assert sorted(tmp_path.rglob("*")) == before
@@ -359,7 +365,7 @@ def test_bad_input_one_message_nothing_written(tmp_path, capsys, case, message):
     if case == "corrupt":
         sweep = corrupt_sweep(tmp_path)
     before = sorted(tmp_path.rglob("*"))
-    assert figures.main([str(sweep)]) == 1
+    assert figures_cli.main([str(sweep)]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1
     assert sorted(tmp_path.rglob("*")) == before
@@ -375,5 +381,5 @@ def test_cli_refuses_a_corrupt_line_and_draws_a_cut_final_one(tmp_path):
     path = sweep / "valve/vice/metrics.jsonl"
     lines = path.read_text().splitlines(keepends=True)
     path.write_text("".join(lines[:2] + lines[3:]) + '{"step": 55')
-    written = figures.write_figures(sweep)
+    written = write_figures(sweep)
     assert (sweep / "figures/fig7_valve.png").exists() and written[-1] == sweep / "summary.md"
