@@ -12,6 +12,11 @@ after `--env-steps` transitions; the actor, then or on Ctrl-C, SIGTERM or the st
 `<out>/STOP`, parks the hand. A learner started again on the same `--out` resumes from its
 checkpoint. Without `--goal-images` the twin's classifier learns from simulated goal examples.
 
+The actor's control loop runs at real-time priority (`--realtime-priority`, SCHED_FIFO 10 by
+default; without the privilege it warns and runs at ordinary priority) and records the period it
+keeps in `<out>/actor_period.json` (`envs.robot.timing`: median, p99 and max deviation from 100 ms,
+late steps, each step's work, the safety events), every minute and when it stops.
+
 A port or camera that cannot be opened, a goal folder without a usable image, or a latency or speed
 the clock cannot keep ends with one line naming it and exit status 2, before the hand moves.
 """
@@ -44,9 +49,10 @@ from envs.robot import (
     stop_on_signals,
 )
 from envs.robot.protocol import PERIOD
+from envs.robot.timing import period_summary, take_realtime_priority
 from experiments import train as sim_train
 from experiments.profiles import PROFILES, RunConfig, make_run_config
-from experiments.robot_actor import Actor, ActorSettings
+from experiments.robot_actor import Actor, ActorSettings, write_period_report
 from experiments.robot_learner import (
     Learner,
     LearnerError,
@@ -61,6 +67,13 @@ from r3l_jax.run_log import show_messages
 
 logger = logging.getLogger("r3l_jax")
 STOP_FILE = "STOP"
+PERIOD_FILE = "actor_period.json"
+# The actor's control loop runs under SCHED_FIFO at this priority, twin and hardware alike: at
+# ordinary priority it waits for a core behind every busy thread of the machine (the learner's
+# XLA threads, other processes), so that on a loaded machine its steps start late by whole
+# scheduler slices; a real-time thread is woken when its step is due. Low among real-time
+# priorities, below the kernel's interrupt threads.
+DEFAULT_REALTIME_PRIORITY = 10
 # Goal photos are saved at the largest image size, so one folder serves every profile.
 CAPTURE_SIZE = 64
 
@@ -93,6 +106,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--transitions", help="transitions endpoint (default ipc://<out>/transitions)")
     parser.add_argument("--params", help="parameters endpoint (default ipc://<out>/params)")
     parser.add_argument("--actor-steps", type=int, help="stop the actor after this many control steps")
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=DEFAULT_REALTIME_PRIORITY,
+        metavar="N",
+        help="the actor's control loop's SCHED_FIFO priority, 1-99, 0 for ordinary scheduling (default "
+        f"{DEFAULT_REALTIME_PRIORITY}; without the privilege it warns and runs at ordinary priority)",
+    )
     args = parser.parse_args(argv)
     if args.twin is None and args.dclaw is None and (args.capture_goals is None or args.camera is None):
         parser.error("give --twin TASK or --dclaw PORT (or --camera with --capture-goals)")
@@ -103,6 +124,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--capture-goals needs --goal-images, the folder to save into")
     if args.dclaw is not None and args.capture_goals is None and args.goal_images is None:
         parser.error("--dclaw needs --goal-images: a real robot's reward comes from photos of success")
+    if not 0 <= args.realtime_priority <= 99:
+        parser.error("--realtime-priority must lie in 0..99")
     for name in ("env_steps", "updates_per_transition", "checkpoint_every", "actor_steps", "capture_goals"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -198,13 +221,27 @@ def learner_main(args: argparse.Namespace, parts: Parts) -> None:
 
 
 def actor_main(args: argparse.Namespace, parts: Parts, robot, done=lambda: False) -> None:
-    """Act until `--actor-steps`, `done()`, or a stop parks the hand; the hand is parked at the end."""
+    """Act until `--actor-steps`, `done()`, or a stop parks the hand; the hand is parked at the end,
+    and the control period kept is in `<out>/actor_period.json`."""
+    args.out.mkdir(parents=True, exist_ok=True)
     hand = SafeRobot(robot, joint_limits(_model(args, robot)), SafetyConfig(stop_file=str(args.out / STOP_FILE)))
     watchdog = hand.start_watchdog(poll=PERIOD / 10)
     stop_on_signals(hand)
     link = transport.ActorLink(*endpoints(args))
+    period_file, actor = args.out / PERIOD_FILE, None
     try:
-        actor = Actor(parts, hand, link, ActorSettings(seed=args.seed))
+        actor = Actor(parts, hand, link, ActorSettings(seed=args.seed, period_file=period_file))
+        # The control thread alone, and only now: the threads started before keep ordinary priority
+        # (ZeroMQ's, which can abort when started from a real-time thread; XLA's; the watchdog's),
+        # as does the learner, started before.
+        refused = args.realtime_priority and take_realtime_priority(args.realtime_priority)
+        if refused:
+            logger.warning(
+                "actor: the control loop runs at ordinary priority, late on a busy machine: SCHED_FIFO %d was "
+                "refused (%s); allow it with CAP_SYS_NICE or an rtprio limit, or pass --realtime-priority 0",
+                args.realtime_priority,
+                refused,
+            )
         while not done() and (args.actor_steps is None or actor.steps < args.actor_steps):
             if not actor.step():
                 time.sleep(PERIOD / 2)  # no policy yet: the watchdog holds the hand meanwhile
@@ -216,6 +253,10 @@ def actor_main(args: argparse.Namespace, parts: Parts, robot, done=lambda: False
         watchdog.set()
         link.close()
         robot.close()
+        if actor is not None:
+            report = actor.period_report()
+            write_period_report(period_file, report)
+            logger.info("actor: %s; %s", period_summary(report), period_file)
 
 
 def _model(args: argparse.Namespace, robot):

@@ -12,12 +12,22 @@ transitions in the bounded outbox, and re-sends them when a learner says it lack
 first message it has no policy, and the hand stays held by the safety layer's watchdog. Its first
 transition is numbered after the last one the learner holds, so a restarted actor goes on where
 the learner is. A dropped camera frame is replaced by the last frame that arrived.
+
+It records its own clock from the first step it acts on (`envs.robot.timing`): each step's start
+and work, as wall time, two floats a step. Their statistics go to `ActorSettings.period_file`
+every `report_every` steps, in the slack of a step after its action is sent, so that a killed
+actor leaves those up to its last minute; `experiments.robot` writes them again when it stops.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import json
 import logging
+import os
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +36,8 @@ from flax import serialization
 
 from envs import dclaw
 from envs.robot import Robot, SafeRobot
-from envs.robot.protocol import PERIOD
+from envs.robot.protocol import PERIOD, action_to_targets
+from envs.robot.timing import StepTimes, thread_scheduling, wall_period
 from experiments.robot_learner import Parts, acting_policy
 from r3l_jax import iteration as it
 from r3l_jax import sac, transport, vae
@@ -42,6 +53,12 @@ def observe(robot: Robot, last_action: np.ndarray, last_frame: np.ndarray) -> di
         "claw_qpos": np.asarray(robot.read_joints(), np.float32),
         "last_action": np.asarray(last_action, np.float32),
     }
+
+
+def blank_observation(image_size: int) -> dict:
+    """An observation of nothing: a black frame, zero joints, zero last action."""
+    zeros = np.zeros(dclaw.NUM_JOINTS, np.float32)
+    return {"pixels": np.zeros((image_size, image_size, 3), np.uint8), "claw_qpos": zeros, "last_action": zeros}
 
 
 def parameter_templates(parts: Parts, agent: sac.SACState) -> dict:
@@ -71,6 +88,15 @@ def make_act(parts: Parts):
 class ActorSettings:
     outbox: int = 36_000  # transitions kept for re-sending: an hour at 10 Hz
     seed: int = 0
+    period_file: Path | None = None  # where the control period's statistics go (None: nowhere)
+    report_every: int = 600  # control steps between writes of period_file: a minute at 10 Hz
+
+
+def write_period_report(path: Path, report: dict) -> None:
+    """`report` as JSON at `path`, through a rename, so a reader never sees half of it."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(report, indent=2) + "\n")
+    os.replace(partial, path)
 
 
 class Actor:
@@ -84,6 +110,9 @@ class Actor:
         self.agent_template = sac.init(parts.networks.sac, parts.learner, jax.random.key(0))
         self.templates = parameter_templates(parts, self.agent_template)
         self.act = make_act(parts)
+        self.settings = settings
+        self.times = StepTimes()
+        self._compile(settings.seed)
         self.outbox = transport.Outbox(settings.outbox)
         self.key = jax.random.key(settings.seed)
         self.policies: dict | None = None
@@ -92,6 +121,24 @@ class Actor:
         self.steps = 0  # control steps taken by this actor
         self.obs: dict | None = None
         self.next_time = 0.0
+
+    def _compile(self, seed: int) -> None:
+        """Run the action's programs once on the templates, so the first step the clock times does
+        not compile them."""
+        obs = blank_observation(self.parts.config.iteration.image_size)
+        jax.block_until_ready(self.act(self.agent_template, self.templates["vae"], obs, jax.random.key(seed)))
+        action_to_targets(obs["last_action"], obs["claw_qpos"])
+
+    def period_report(self) -> dict:
+        """The control period kept so far (`envs.robot.timing.period_statistics`), the scheduling
+        of the thread that keeps it (this one's), and the safety layer's events."""
+        kinds = collections.Counter(event.kind for event in self.hand.events)
+        return {
+            **self.times.statistics(wall_period(self.robot.clock)),
+            "control_thread": thread_scheduling(),
+            "safety_events": sum(kinds.values()),
+            "safety_events_by_kind": dict(sorted(kinds.items())),
+        }
 
     def receive(self) -> None:
         """Take the newest parameter message, if one came, and act on what it says of the learner."""
@@ -120,10 +167,13 @@ class Actor:
             return False
         clock = self.robot.clock
         if self.obs is None:
-            size = self.parts.config.iteration.image_size
-            blank = np.zeros((size, size, 3), np.uint8)  # seen only if the very first frame is dropped
-            self.obs = observe(self.robot, np.zeros(dclaw.NUM_JOINTS, np.float32), blank)
+            # Its frame is seen only if the very first frame is dropped.
+            blank = blank_observation(self.parts.config.iteration.image_size)
+            self.obs = observe(self.robot, blank["last_action"], blank["pixels"])
+            # The clock starts after the first observation, which on the twin first simulates
+            # the time the actor waited for a policy.
             self.next_time = clock.now()
+            self.times.start(time.perf_counter())
         name = acting_policy(self.parts, self.seq)
         action = self.act(
             self.policies["agents"][name], self.policies["vae"], self.obs, jax.random.fold_in(self.key, self.seq)
@@ -131,7 +181,11 @@ class Actor:
         last_action = self.hand.act(np.asarray(action))
         # A late step delays the steps after it rather than shortening them.
         self.next_time = max(self.next_time + PERIOD, clock.now())
+        self.times.worked(time.perf_counter())
+        if self.settings.period_file is not None and (self.steps + 1) % self.settings.report_every == 0:
+            write_period_report(self.settings.period_file, self.period_report())
         clock.sleep_until(self.next_time)
+        self.times.start(time.perf_counter())
         next_obs = observe(self.robot, last_action, self.obs["pixels"])
         self.outbox.add(self.seq, transport.transition_message(self.seq, self.obs, action, next_obs))
         self.outbox.flush(self.link.send)

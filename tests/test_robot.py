@@ -1,5 +1,5 @@
 """The robot path: Protocol 2.0 packets, the D'Claw driver to the wire, the camera, the digital
-twin and the safety layer."""
+twin, the safety layer and the statistics of a control loop's period."""
 
 import os
 import signal
@@ -17,6 +17,7 @@ from envs.robot import dynamixel as dxl
 from envs.robot.dclaw_driver import DCLAW_IDS, DClaw, check_baud, joints_to_ticks, open_dclaw, ticks_to_joints
 from envs.robot.protocol import ManualClock, RobotError, WallClock, action_to_targets, joint_limits
 from envs.robot.safety import RobotStopped, SafeRobot, SafetyConfig, stop_on_signals
+from envs.robot.timing import StepTimes, period_statistics, period_summary, wall_period
 from envs.robot.twin import Twin, TwinConfig, make_twin
 
 H = bytes.fromhex
@@ -403,3 +404,31 @@ def test_a_signal_parks_the_hand(env):
     finally:
         signal.signal(signal.SIGUSR1, previous[signal.SIGUSR1])
     assert safe.stopped and safe.events[0].cause == "signal SIGUSR1"
+
+
+def test_the_period_statistics_of_known_steps():
+    # Every 100 ms, but the fourth step starts 20 ms late and the fifth on time again.
+    starts, work = [0.0, 0.1, 0.2, 0.32, 0.4, 0.5], [0.01, 0.01, 0.03, 0.01, 0.01, 0.02]
+    stats = period_statistics(starts, work, target=0.1)
+    assert stats["steps"] == 5 and stats["target_period_ms"] == pytest.approx(100)
+    deviation = stats["period_deviation_ms"]
+    assert deviation["median"] == pytest.approx(0, abs=1e-9)
+    assert deviation["p99"] == pytest.approx(20) and deviation["max"] == pytest.approx(20)
+    assert stats["late_steps"] == 1  # the 80 ms period after it is early, not late
+    assert stats["period_ms"]["max"] == pytest.approx(120) and stats["step_work_ms"]["median"] == pytest.approx(10)
+    assert "p99 20.00 ms" in period_summary(stats) and "1 late" in period_summary(stats)
+    unpaced = period_statistics(starts, work, target=None)
+    assert "period_deviation_ms" not in unpaced and unpaced["period_ms"]["median"] == pytest.approx(100)
+    assert period_statistics([0.0], [], target=0.1)["period_deviation_ms"] is None
+    assert wall_period(WallClock(speed=2.0)) == pytest.approx(0.05) and wall_period(ManualClock()) is None
+
+
+def test_step_times_grow_and_leave_out_an_unfinished_step():
+    times = StepTimes(capacity=2)
+    for k in range(5):
+        times.start(0.1 * k)
+        if k < 4:
+            times.worked(0.1 * k + 0.01)
+    stats = times.statistics(target=0.1)
+    assert stats["steps"] == 4 and stats["late_steps"] == 0
+    assert stats["step_work_ms"]["max"] == pytest.approx(10)

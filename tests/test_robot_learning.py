@@ -1,6 +1,8 @@
 """The actor/learner split on the twin: the outbox and sequence rules, a learner killed and
-restarted under a running actor, and the CLI's refusals of bad input."""
+restarted under a running actor (which records its control period), and the CLI's refusals of bad
+input."""
 
+import json
 import os
 import signal
 import subprocess
@@ -16,7 +18,7 @@ from PIL import Image
 from envs import goals as goal_data
 from envs.robot import SafeRobot, joint_limits, make_twin
 from experiments import robot
-from experiments.robot_actor import Actor
+from experiments.robot_actor import Actor, ActorSettings
 from experiments.robot_learner import accept, initial_state, make_parts
 from r3l_jax import counters, transport
 
@@ -95,7 +97,8 @@ def _step_until(actor: Actor, done, seconds: float, step: bool = True) -> None:
 
 def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
     """Transitions 0..59 of the twin reach the learner's replay in order, each once, although
-    the learner is SIGKILLed mid-run (the actor acting on meanwhile) and started again."""
+    the learner is SIGKILLed mid-run (the actor acting on meanwhile) and started again; the actor
+    writes its control period's record as it goes."""
     run, goals = tmp_path / "run", _goal_folder(tmp_path / "goals")
     argv = ["--twin", "valve", "--profile", "smoke", "--out", str(run), "--goal-images", str(goals)]
     argv += ["--env-steps", "60", "--checkpoint-every", "10"]
@@ -116,7 +119,9 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
         },
     )
     link = transport.ActorLink(*robot.endpoints(args))
-    actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
+    period_file = run / robot.PERIOD_FILE
+    settings = ActorSettings(period_file=period_file, report_every=10)
+    actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link, settings)
     learner = _learner(argv)
     try:
         _step_until(actor, lambda: actor.seq == 35, 300)
@@ -141,6 +146,12 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
     replay = state.train.forward.replay
     seqs = np.asarray(replay.transitions["seq"][: int(replay.num_segments)]).ravel()
     assert seqs.tolist() == list(range(60))
+    written = json.loads(period_file.read_text())  # the last of the writes every 10 steps
+    assert written["steps"] % 10 == 9 and written["steps"] <= actor.steps
+    assert written["target_period_ms"] is None  # an unpaced twin: periods, but no deviation from one
+    assert written["period_ms"]["median"] > 0 and 0 < written["step_work_ms"]["median"] <= written["period_ms"]["max"]
+    assert written["safety_events"] == sum(written["safety_events_by_kind"].values())
+    assert actor.period_report()["steps"] == actor.steps
 
 
 def _video(path: Path) -> Path:
