@@ -67,6 +67,11 @@ DISTINCT = [
     for i, m in enumerate(methods.METHODS.values())
     if m.name != "r3l_no_vae" and _fields(m) not in [_fields(n) for n in list(methods.METHODS.values())[:i]]
 ]
+# The other Fig. 4 cells are observation x reward x resets; the cells run here hold every pair of
+# those choices, and each of these two only combines paths that run in them (pixels with resets in
+# sac_pixels_true_resets, the classifier with resets in sac_state_vice_resets).
+PAIRS_ELSEWHERE = {"sac_pixels_vice_resets", "sac_state_true_resets"}
+RUN = [name for name in DISTINCT if name not in PAIRS_ELSEWHERE]
 
 
 def test_only_exact_duplicates_are_skipped():
@@ -74,7 +79,20 @@ def test_only_exact_duplicates_are_skipped():
     assert skipped == {"sac_pixels_vice_reset_free", "sac_pixels_true_reset_free"}
 
 
-@pytest.mark.parametrize("name", DISTINCT)
+def fig4_choices(names) -> set[tuple]:
+    """(observation, reward, resets) of the single-policy methods without a VAE: the Fig. 4 cells."""
+    cells = [methods.get(name) for name in names]
+    return {(m.observation, m.forward.extrinsic, m.resets) for m in cells if m.second is None and m.encoder == "conv"}
+
+
+def test_the_cells_run_hold_every_pair_of_choices():
+    run, every = fig4_choices(RUN), fig4_choices(methods.METHODS)
+    assert len(every) == 8
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        assert {(c[i], c[j]) for c in run} == {(c[i], c[j]) for c in every}
+
+
+@pytest.mark.parametrize("name", RUN)
 def test_every_method_runs_with_finite_metrics(name, examples):
     iteration, state, goals = start(small_config(name, program="cycle"), examples)
     state, first = iteration.cycle(state, goals)
