@@ -37,7 +37,7 @@ from jax.sharding import Mesh
 import envs
 from experiments import overrides
 from experiments.profiles import PROFILES, make_run_config
-from r3l_jax import counters, sharding, vae, vice
+from r3l_jax import counters, vae, vice
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
 from r3l_jax.config import CONV_DTYPES, CONV_IMPLS
@@ -53,17 +53,16 @@ def _seconds_per_call(run, calls: int) -> float:
 
 def _start(config: it.IterationConfig, seeds: int, program: str, mesh: Mesh | None = None):
     iteration = it.make_iteration(dataclasses.replace(config, program=program), seeds, mesh=mesh)
-    mesh = iteration.mesh
+    place = iteration.placement
     vae_state = None
     if config.method_spec.encoder == "vae":
-        one = vae.init(iteration.networks.vae, jax.random.key(1))
-        vae_state = sharding.shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * seeds), one), mesh)
-    state = iteration.init(sharding.shard_seeds(jax.random.split(jax.random.key(0), seeds), mesh), vae_state)
+        vae_state = place.per_seed(vae.init(iteration.networks.vae, jax.random.key(1)))
+    state = iteration.init(place.seed_keys(0), vae_state)
     image = config.image_size
     goals = it.GoalExamples(
         {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}, {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}
     )
-    return iteration, state, sharding.replicate(goals, mesh)
+    return iteration, state, place.everywhere(goals)
 
 
 class _Timed:
@@ -87,7 +86,7 @@ class _Timed:
         self.seconds.append(time.perf_counter() - start)
 
     def grad_steps(self) -> int:
-        return counters.to_int(jax.tree.map(lambda x: x[0], self.state.train.grad_steps))
+        return counters.to_int(self.iteration.placement.first_seed(self.state.train.grad_steps))
 
     def row(self) -> dict:
         before = self.grad_steps()

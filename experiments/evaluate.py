@@ -46,7 +46,7 @@ def evaluate_checkpoint(run_dir: Path, step: int | None, videos: int, progress: 
     key = jax.random.fold_in(train.evaluation_key(config), step)
     show = progress and sharding.is_writer()
     with timed(f"compiling and running the evaluation ({seeds} seeds x {len(iteration.env.eval_starts)} starts)", show):
-        measures = sharding.to_host(it.make_evaluate(iteration, seeds)(states, key))
+        measures = iteration.placement.to_host(it.make_evaluate(iteration, seeds)(states, key))
     record = {
         "task": config.iteration.task,
         "method": config.iteration.method,

@@ -211,8 +211,7 @@ def duration(seconds: float) -> str:
 
 def plan_text(plan: Plan, args: argparse.Namespace) -> str:
     """The runs the sweep makes, each one's budget and estimated training time, and where the figures go."""
-    processes = jax.process_count()
-    devices = sharding.devices_per_process(args.seeds, jax.local_device_count(), processes) * processes
+    devices = len(sharding.seed_devices(args.seeds))
     rate = estimated_rate(plan.profile, args.seeds // devices)
     lines = [
         f"plan: {len(plan.runs)} runs of {args.seeds} seeds each (a run's seeds train together, "

@@ -403,7 +403,7 @@ def write_videos(
     starts = tuple(range(min(count, len(iteration.env.eval_starts))))
     if not starts:
         return []
-    first_seed = sharding.first_local_seed(states.train)  # seed 0 on process 0, the one writing
+    first_seed = iteration.placement.first_seed(states.train)  # seed 0 on process 0, the one writing
     viewer = envs.load(iteration.config.task, physics="c", image_size=VIDEO_SIZE)
     render = jax.jit(jax.vmap(viewer.render))  # one start's frames a call, so the bar moves per GIF
     folder.mkdir(parents=True, exist_ok=True)
@@ -451,37 +451,24 @@ def seed_means(metrics: dict) -> dict:
     return record
 
 
-def seed_keys(config: RunConfig, seeds: int, mesh) -> jax.Array:
-    return sharding.shard_seeds(jax.random.split(jax.random.key(config.seed), seeds), mesh)
-
-
 def evaluation_key(config: RunConfig) -> jax.Array:
     """The key every evaluation of the run folds its env step into: a stream of its own."""
     return jax.random.key(config.seed + 4_000_037)
-
-
-def stacked(vae_state: vae.VAEState | None, seeds: int, mesh):
-    """The one frozen VAE, repeated for every seed (None for a method without one)."""
-    if vae_state is None:
-        return None
-    return sharding.shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * seeds), vae_state), mesh)
 
 
 def restored_states(
     run_dir: Path, iteration: it.Iteration, config: RunConfig, seeds: int, step: int | None = None
 ) -> tuple[it.RunState, int]:
     """The run's checkpoint at `step` (the newest when None), placed as `iteration` wants it."""
+    place = iteration.placement
     uses_vae = config.iteration.method_spec.encoder == "vae"
     fresh_vae = (lambda: vae.init(iteration.networks.vae, jax.random.key(0))) if uses_vae else (lambda: None)
-    like = jax.eval_shape(
-        lambda keys: iteration.init(keys, stacked(fresh_vae(), seeds, iteration.mesh)),
-        seed_keys(config, seeds, iteration.mesh),
-    )
+    like = jax.eval_shape(lambda keys: iteration.init(keys, place.per_seed(fresh_vae())), place.seed_keys(config.seed))
     wanted = run_dict(config, seeds)
     try:
         return checkpoint.restore(
             run_dir,
-            sharding.seed_sharded_shapes(like, iteration.mesh),
+            place.restore_target(like),
             wanted,
             step=step,
             ignore=RESUMABLE_CHANGES,
@@ -531,13 +518,13 @@ def train_in_held_dir(
 ) -> dict:
     """`train`, in a run directory this process holds, with the user's goal photos read."""
     wanted = run_dict(config, seeds)
-    mesh = sharding.seed_mesh(seeds)
-    iteration = it.make_iteration(config.iteration, seeds, mesh=mesh)
+    iteration = it.make_iteration(config.iteration, seeds)
+    place = iteration.placement
     per_cycle = iteration.env_steps_per_cycle
     history = prepare_run_dir(run_dir, wanted, resume, per_cycle)
     restored = checkpoint.latest_step(run_dir) if resume else None
     show = progress and sharding.is_writer()  # process 0 alone draws
-    goals = sharding.replicate(goal_examples(run_dir, config, photos, restored is not None, show), mesh)
+    goals = place.everywhere(goal_examples(run_dir, config, photos, restored is not None, show))
     starts = len(iteration.env.eval_starts)
     evaluate = timed_first_call(
         it.make_evaluate(iteration, seeds), f"compiling the evaluation ({seeds} seeds x {starts} starts)", show
@@ -548,7 +535,7 @@ def train_in_held_dir(
     else:
         uses_vae = config.iteration.method_spec.encoder == "vae"
         vae_state = pretrained_vae(run_dir, config, iteration, show) if uses_vae else None
-        states, start = iteration.init(seed_keys(config, seeds, mesh), stacked(vae_state, seeds, mesh)), 0
+        states, start = iteration.init(place.seed_keys(config.seed), place.per_seed(vae_state)), 0
     history = [*history, run_provenance(start)]
     write_config(run_dir, wanted, history)
 
@@ -559,7 +546,7 @@ def train_in_held_dir(
     last_eval = None
 
     def evaluation(env_steps: int) -> dict:
-        return sharding.to_host(evaluate(states, jax.random.fold_in(eval_key, env_steps)))
+        return place.to_host(evaluate(states, jax.random.fold_in(eval_key, env_steps)))
 
     with (
         metrics_writer(run_dir, resume, restored) as writer,
@@ -574,7 +561,7 @@ def train_in_held_dir(
         wall = time.perf_counter()
         for cycle in range(cycles_done, total_cycles):
             states, metrics = run_cycle(states, goals)
-            metrics = sharding.to_host(metrics)
+            metrics = place.to_host(metrics)
             env_steps = (cycle + 1) * per_cycle
             broken = nonfinite_learner(metrics)
             if broken:
@@ -598,7 +585,7 @@ def train_in_held_dir(
 
     if last_eval is None:  # resumed at its last step: nothing left to train
         last_eval = evaluation(start)
-    final_env_steps = counters.to_int(sharding.first_local_seed(states.train.env_steps))
+    final_env_steps = counters.to_int(place.first_seed(states.train.env_steps))
     summary = {
         "task": config.iteration.task,
         "method": config.iteration.method,

@@ -200,11 +200,11 @@ class GoalExamples:
 @dataclasses.dataclass(frozen=True, eq=False)
 class Iteration:
     """The built program. `init(key, vae_state)` and `cycle(states, goals)` take and return
-    seed-batched states, each device of `mesh` holding its own seeds (`r3l_jax.sharding`); `cycle`
-    donates its input."""
+    seed-batched states, each device of `placement.mesh` holding its own seeds (`r3l_jax.sharding`),
+    which `placement` places and gathers; `cycle` donates its input."""
 
     config: IterationConfig
-    mesh: Mesh
+    placement: sharding.Placement
     learner: Config
     env: envs.Env
     networks: ts.Networks
@@ -479,7 +479,7 @@ def make_iteration(
 
     return Iteration(
         config=config,
-        mesh=mesh,
+        placement=sharding.Placement(mesh, num_seeds),
         learner=learner,
         env=env,
         networks=networks,
@@ -607,7 +607,8 @@ def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, j
     evaluation on or off changes no training number.
     """
     starts = jnp.asarray(iteration.env.eval_starts)
-    env = _evaluation_env(iteration, sharding.seeds_per_device(num_seeds, iteration.mesh) * starts.shape[0])
+    mesh = iteration.placement.mesh
+    env = _evaluation_env(iteration, sharding.seeds_per_device(num_seeds, mesh) * starts.shape[0])
 
     def measures(train: ts.TrainState, key: jax.Array) -> dict:
         final, _ = _policy_rollout(iteration, env, train, key, starts)
@@ -616,7 +617,7 @@ def make_evaluate(iteration: Iteration, num_seeds: int) -> Callable[[RunState, j
             "eval/success": final.metrics["success"].astype(jnp.float32),
         }
 
-    per_seed = sharding.map_seeds(measures, iteration.mesh, in_axes=(0, None))
+    per_seed = sharding.map_seeds(measures, mesh, in_axes=(0, None))
     return jax.jit(lambda states, key: per_seed(states.train, key))
 
 

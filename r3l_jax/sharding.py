@@ -16,19 +16,29 @@ checkpoints and the summary. With several processes, every process holds N / pro
 evenly) on its first d local devices, so each host owns one contiguous slice of the seeds and seed
 0 is on process 0.
 
+What the scripts place and gather, they ask of the run's `Placement` (`Iteration.placement`), in
+their own words: the seeds' keys, a copy for every seed, what all seeds share, a checkpoint's restore
+target, results to the host, seed 0's view. The functions here that take a mesh are its mechanics,
+and what `r3l_jax.iteration` builds the programs with.
+
 Several hosts: `initialize_distributed` joins the processes of one run; process 0 alone writes the
-run directory (`is_writer`), `to_host` gathers seed-sharded results to every process, and `barrier`
-orders process 0's writes before the others read them.
+run directory (`is_writer`), `Placement.to_host` gathers seed-sharded results to every process,
+`from_process_0` hands every process process 0's value, and `barrier` orders process 0's writes
+before the others read them. These are module functions, not the Placement's: they are about the
+processes, hold no array on the mesh, and are called where no run is built yet (a sweep between
+runs, a checkpoint's commit, the VAE before its copies are placed).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
@@ -70,13 +80,20 @@ def devices_per_process(num_seeds: int, local_devices: int, processes: int = 1) 
     return max(d for d in range(1, local_devices + 1) if local_seeds % d == 0)
 
 
-def seed_mesh(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """The ("seeds",) mesh of a run of `num_seeds` over `devices` (default: every visible device)."""
+def seed_devices(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> list[jax.Device]:
+    """The devices of `devices` (default: every visible device) that a run of `num_seeds` spreads its
+    seeds over: the first `devices_per_process` of every process's own."""
     devices = list(jax.devices() if devices is None else devices)
     processes = sorted({d.process_index for d in devices})
     by_process = [[d for d in devices if d.process_index == p] for p in processes]
     count = devices_per_process(num_seeds, min(len(ds) for ds in by_process), len(processes))
-    chosen = [d for ds in by_process for d in ds[:count]]
+    return [d for ds in by_process for d in ds[:count]]
+
+
+def seed_mesh(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """The ("seeds",) mesh of a run of `num_seeds` over `devices` (default: every visible device)."""
+    devices = list(jax.devices() if devices is None else devices)
+    chosen = seed_devices(num_seeds, devices)
     if len(chosen) < len(devices):
         logger.warning(
             "%d seeds on %d of the %d devices (the most that hold an equal number of seeds each), leaving %d idle",
@@ -124,13 +141,6 @@ def map_seeds(fn: Callable, mesh: Mesh, in_axes: int | tuple[int | None, ...] = 
     )
 
 
-def to_host(tree: Any) -> Any:
-    """Seed-sharded arrays as whole numpy arrays on every process."""
-    if jax.process_count() == 1:
-        return jax.device_get(tree)  # one batched transfer, where the gather copies leaf by leaf
-    return multihost_utils.process_allgather(tree, tiled=True)
-
-
 def first_local_seed(tree: Any) -> Any:
     """The lowest seed this process holds, taken from its own shard (no cross-device program): seed 0
     on process 0."""
@@ -140,6 +150,44 @@ def first_local_seed(tree: Any) -> Any:
         return shard.data[0]
 
     return jax.tree.map(first, tree)
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """Where the seed-batched arrays of a run of `num_seeds` seeds live (`mesh`), and how they come
+    back: every placing and gathering a script does goes through here."""
+
+    mesh: Mesh
+    num_seeds: int
+
+    def seed_keys(self, seed: int) -> jax.Array:
+        """The seeds' initial keys, split from the run's `seed`, each on the device of its seed."""
+        return shard_seeds(jax.random.split(jax.random.key(seed), self.num_seeds), self.mesh)
+
+    def per_seed(self, tree: Any) -> Any:
+        """A copy of `tree` for every seed (a leading seeds axis), each on the device of its seed: one
+        state that all seeds start from, e.g. the frozen VAE. None stays None."""
+        return shard_seeds(jax.tree.map(lambda x: jnp.stack([x] * self.num_seeds), tree), self.mesh)
+
+    def everywhere(self, tree: Any) -> Any:
+        """`tree` on every device, whole: what all seeds read, e.g. the goal examples."""
+        return replicate(tree, self.mesh)
+
+    def restore_target(self, like: Any) -> Any:
+        """The abstract arrays, placed as the seeds are, that a checkpoint of states shaped `like`
+        restores into."""
+        return seed_sharded_shapes(like, self.mesh)
+
+    def to_host(self, tree: Any) -> Any:
+        """Seed-batched results (metrics, measures) as whole numpy arrays on every process."""
+        if jax.process_count() == 1:
+            return jax.device_get(tree)  # one batched transfer, where the gather copies leaf by leaf
+        return multihost_utils.process_allgather(tree, tiled=True)
+
+    def first_seed(self, tree: Any) -> Any:
+        """One seed's view of seed-batched `tree`, read from this process's own shard: seed 0 on
+        process 0, the one writing."""
+        return first_local_seed(tree)
 
 
 def is_writer() -> bool:

@@ -1,6 +1,7 @@
 """Seeds spread over devices (`r3l_jax.sharding`), on 4 host devices forced in subprocesses (the
-device count is fixed when JAX starts): the compiled cycle and evaluation keep every state on the
-device owning its seed and move nothing between devices; a checkpoint restores onto the shardings;
+device count is fixed when JAX starts): a run's `Placement` puts one block of seeds on each device
+and gives them back whole; the compiled cycle and evaluation keep every state on the device owning
+its seed and move nothing between devices; a checkpoint restores onto the shardings;
 a sharded `experiments.train` run resumes bitwise, gives its seeds bitwise what a run with the same
 seeds per device on fewer devices gives them, and matches the single-device run to float rounding.
 
@@ -49,6 +50,35 @@ def test_devices_per_process_is_the_most_that_divide_the_seeds(seeds, local_devi
 def test_seeds_that_do_not_split_over_the_processes_are_refused():
     with pytest.raises(ValueError, match="cannot be split evenly over 3 processes"):
         sharding.devices_per_process(10, 8, 3)
+
+
+def check_placement() -> None:
+    """Run in a subprocess with DEVICES devices (see the test below)."""
+    seeds = 2 * DEVICES
+    place = sharding.Placement(sharding.seed_mesh(seeds), seeds)
+    keys = place.seed_keys(3)
+    assert np.array_equal(raw(keys), raw(jax.random.split(jax.random.key(3), seeds)))
+    one = {"w": np.arange(3, dtype=np.float32)}
+    copies = place.per_seed(one)
+    for placed in (keys, copies["w"]):
+        blocks = sorted(placed.addressable_shards, key=lambda s: s.index[0].start)
+        assert [s.device for s in blocks] == list(place.mesh.devices)
+        assert [s.index[0] for s in blocks] == [slice(2 * i, 2 * i + 2) for i in range(DEVICES)]
+    assert place.per_seed(None) is None
+    host = place.to_host(copies)["w"]
+    assert isinstance(host, np.ndarray) and np.array_equal(host, np.stack([one["w"]] * seeds))
+    assert np.array_equal(place.first_seed(copies)["w"], one["w"])
+    shared = place.everywhere(one)["w"].addressable_shards
+    assert len(shared) == DEVICES and all(np.array_equal(s.data, one["w"]) for s in shared)
+    assert place.restore_target(jax.eval_shape(lambda: copies))["w"].sharding == copies["w"].sharding
+
+
+def test_placement_puts_one_block_of_seeds_on_each_device():
+    command = [sys.executable, "-c", "from tests.test_sharding import check_placement; check_placement()"]
+    done = subprocess.run(
+        command, cwd=ROOT, env=forced_devices_env(DEVICES), capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
 
 
 def check_compiled_programs(run_dir: Path) -> None:
