@@ -1,6 +1,6 @@
 """The actor/learner split on the twin: the outbox and sequence rules, a learner killed and
-restarted under a running actor (which records its control period), and the CLI's refusals of bad
-input."""
+restarted under a running actor (which records its control period) and then that actor replaced,
+and the CLI's refusals of bad input."""
 
 import json
 import os
@@ -95,10 +95,11 @@ def _step_until(actor: Actor, done, seconds: float, step: bool = True) -> None:
         time.sleep(0.005)  # an unpaced twin would otherwise take a core from the learner
 
 
-def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
+def test_a_learner_or_an_actor_killed_and_restarted_leaves_every_transition_once(tmp_path):
     """Transitions 0..59 of the twin reach the learner's replay in order, each once, although
-    the learner is SIGKILLed mid-run (the actor acting on meanwhile) and started again; the actor
-    writes its control period's record as it goes."""
+    the learner is SIGKILLed mid-run (the actor acting on meanwhile) and started again, and then the
+    actor dies (its link gone with whatever it had not sent) and a new one takes over the hand; the
+    first actor writes its control period's record as it goes."""
     run, goals = tmp_path / "run", _goal_folder(tmp_path / "goals")
     argv = ["--twin", "valve", "--profile", "smoke", "--out", str(run), "--goal-images", str(goals)]
     argv += ["--env-steps", "60", "--checkpoint-every", "10"]
@@ -134,6 +135,14 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
             assert actor.step()  # no learner: the actor acts on its last policy
         assert actor.steps == before + 20
         learner = _learner(argv)
+        _step_until(actor, lambda: actor.receive() or actor.status.held >= 44, 300)
+        # The actor dies as a killed process does: its socket closes, unsent transitions and its
+        # outbox are lost. A new actor numbers on from what the learner holds.
+        first_actor_steps = actor.steps
+        link.close()
+        link = transport.ActorLink(*robot.endpoints(args))
+        twin = make_twin("valve", speed=None, image_size=size)
+        actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
         _step_until(actor, lambda: learner.poll() is not None, 300)
         assert learner.returncode == 0
     finally:
@@ -146,8 +155,8 @@ def test_a_learner_killed_and_restarted_holds_every_transition_once(tmp_path):
     replay = state.train.forward.replay
     seqs = np.asarray(replay.transitions["seq"][: int(replay.num_segments)]).ravel()
     assert seqs.tolist() == list(range(60))
-    written = json.loads(period_file.read_text())  # the last of the writes every 10 steps
-    assert written["steps"] % 10 == 9 and written["steps"] <= actor.steps
+    written = json.loads(period_file.read_text())  # the first actor's last write of every 10 steps
+    assert written["steps"] % 10 == 9 and written["steps"] <= first_actor_steps
     assert written["target_period_ms"] is None  # an unpaced twin: periods, but no deviation from one
     assert written["period_ms"]["median"] > 0 and 0 < written["step_work_ms"]["median"] <= written["period_ms"]["max"]
     assert written["safety_events"] == sum(written["safety_events_by_kind"].values())
