@@ -1,28 +1,35 @@
 """Checkpoints of a training run: any pytree train state plus the run's config, under `run_dir/checkpoints/`.
 
-Layout: `run_dir/checkpoints/<step>/` holds `state/` (orbax), `config.json` and `manifest.json` (every
-leaf's tree path, shape and dtype). A checkpoint is written whole into a hidden `.partial-<step>-*`
-directory and then renamed to `<step>`; the rename is the commit, so a process killed at any point
-leaves either the complete new checkpoint or none, and `latest_step` never sees a partial one.
+`run_dir/checkpoints/` is the directory of an orbax `CheckpointManager`, and a checkpoint is its step
+`<step>/`, with three items: `state/` (the state's leaves, `StandardSave`), `config/config.json` (the
+run's config) and `manifest/manifest.json` (every leaf's tree path, shape and dtype), the last two
+`JsonSave`. Orbax writes a step whole as `<step>.orbax-checkpoint-tmp/` and renames it to `<step>/`;
+the rename is the commit, so a process killed at any point leaves either the complete new checkpoint
+or none, and `latest_step` never sees a partial one. The manager keeps the `keep` highest steps.
+
+Checkpoints written before the manager hold the same `state/` with `config.json` and `manifest.json`
+beside it; they are read as they are, and count among the steps that `keep` keeps.
 
 The state is stored as a flat dict of its leaves, and typed PRNG keys as their raw `key_data`, so
 nothing depends on how a given orbax version treats custom pytree nodes, `None` or key dtypes; the
-structure comes back from `like` at restore. One writer per run directory is assumed.
+structure comes back from `like` at restore, checked against the manifest. One writer per run
+directory is assumed.
 
 Sharded states (`r3l_jax.sharding`) are saved shard by shard and restored onto the shardings of
-`like`. In a multi-process run every process calls `save` and `restore` (orbax writes and reads
-each process's shards on a filesystem all of them see); process 0 alone makes, renames and
-deletes the directories, and the others wait for it at barriers.
+`like`. In a multi-process run every process calls `save` and `restore`: orbax writes and reads each
+process's shards on a filesystem all of them see, and its primary host, process 0, alone makes,
+renames and deletes the directories.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import json
+import logging
 import os
 import shutil
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -30,15 +37,19 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
-from jax.experimental import multihost_utils
 
 from r3l_jax import sharding
 
 CHECKPOINTS = "checkpoints"
 STATE = "state"
+CONFIG = "config"
+MANIFEST = "manifest"
 CONFIG_FILE = "config.json"
 MANIFEST_FILE = "manifest.json"
-PARTIAL_PREFIX = ".partial-"
+JSON_ITEMS = {CONFIG: CONFIG_FILE, MANIFEST: MANIFEST_FILE}
+# A save from before the manager wrote its checkpoint into `.partial-<step>-*` and renamed it; one
+# killed before the rename left that directory behind.
+EARLIER_PARTIAL_PREFIX = ".partial-"
 FORMAT_VERSION = 1
 
 
@@ -88,10 +99,18 @@ def _checkpoints_dir(run_dir) -> Path:
     return Path(run_dir).absolute() / CHECKPOINTS
 
 
-def _is_complete(step_dir: Path) -> bool:
-    # manifest.json is written last inside the partial directory, but the rename is what commits;
-    # the file checks only reject directories that were not made by `save` (e.g. a half copy).
-    return (step_dir / MANIFEST_FILE).is_file() and (step_dir / CONFIG_FILE).is_file()
+def _item_file(step_dir: Path, item: str) -> Path:
+    """The file of one JSON item of a checkpoint: in the item's directory, or beside `state/` in a
+    checkpoint from before the manager. Both layouts are read as files, by one code path."""
+    item_dir = step_dir / item
+    return (item_dir if item_dir.is_dir() else step_dir) / JSON_ITEMS[item]
+
+
+def _missing_files(step_dir: Path) -> list[str]:
+    """The JSON items a step directory lacks, by file name. Orbax's rename commits a step, so only a
+    step directory that no save made whole (a half copy, say) lacks any."""
+    paths = [_item_file(step_dir, item) for item in JSON_ITEMS]
+    return [path.name for path in paths if not path.is_file()]
 
 
 def complete_steps(run_dir) -> list[int]:
@@ -99,13 +118,59 @@ def complete_steps(run_dir) -> list[int]:
     root = _checkpoints_dir(run_dir)
     if not root.is_dir():
         return []
-    return sorted(int(p.name) for p in root.iterdir() if p.name.isdigit() and _is_complete(p))
+    return sorted(int(p.name) for p in root.iterdir() if p.name.isdigit() and not _missing_files(p))
 
 
 def latest_step(run_dir) -> int | None:
     """The newest complete checkpoint's step, or None when there is none."""
     steps = complete_steps(run_dir)
     return steps[-1] if steps else None
+
+
+def _write_json(path: Path, obj) -> None:
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+class _JsonItem(ocp.CheckpointHandler):
+    """A `JsonSave` item written whole, by process 0, before the state's writes begin: orbax saves a
+    step's items in name order, and blocking handlers as it comes to them. Orbax's own JSON handler
+    writes beside the state instead, so a failed config or manifest would leave the state's writes
+    going on after `save` has raised and cleared the step."""
+
+    def __init__(self, filename: str):
+        self.filename = filename
+
+    def save(self, directory, args: ocp.args.JsonSave) -> None:
+        if sharding.is_writer():
+            _write_json(Path(directory) / self.filename, args.item)
+
+    def restore(self, directory, args=None):
+        raise NotImplementedError("a checkpoint's JSON items are read as files, by `_read_item`")
+
+
+def _handlers() -> ocp.handlers.DefaultCheckpointHandlerRegistry:
+    """The items of a step: the leaves, and the config and manifest as JSON files named for what they
+    hold (both sort before `state`, so they are written first)."""
+    registry = ocp.handlers.DefaultCheckpointHandlerRegistry()
+    leaves = ocp.StandardCheckpointHandler()
+    registry.add(STATE, ocp.args.StandardSave, leaves)
+    registry.add(STATE, ocp.args.StandardRestore, leaves)
+    for item, filename in JSON_ITEMS.items():
+        registry.add(item, ocp.args.JsonSave, _JsonItem(filename))
+    return registry
+
+
+def _manager(root: Path, keep: int | None = None) -> ocp.CheckpointManager:
+    """Orbax's manager of the checkpoints in `root`, keeping the `keep` highest steps (all for None)."""
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=None if keep is None else ocp.checkpoint_managers.LatestN(keep),
+        enable_async_checkpointing=False,  # `save` returns once its checkpoint is committed
+        lightweight_initialize=True,  # the steps' own orbax metadata is never used
+    )
+    return ocp.CheckpointManager(root, options=options, handler_registry=_handlers())
 
 
 def _is_key(x) -> bool:
@@ -121,44 +186,17 @@ def _as_array(leaf):
     return leaf if hasattr(leaf, "dtype") and hasattr(leaf, "shape") else jax.numpy.asarray(leaf)
 
 
-def _write_json(path: Path, obj) -> None:
-    with open(path, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
+def _leaf_name(i: int) -> str:
+    return f"leaf_{i:06d}"
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
-    """Write `state` and `config` as `run_dir/checkpoints/<step>/`; keep only the newest `keep` checkpoints.
-
-    The new checkpoint is always kept, with the `keep - 1` highest other steps; older ones are deleted
-    only once the new one is committed. Saving a step that exists replaces it. Leftover partial
-    directories of an earlier crash are removed first. Returns the checkpoint's directory.
-    """
-    if keep < 1:
-        raise ValueError(f"keep must be >= 1, got {keep}")
-    step = int(step)
-    if step < 0:
-        raise ValueError(f"step must be >= 0, got {step}")
-    config_json = json.loads(json.dumps(config))  # fails early on a config that JSON cannot hold
-    root = _checkpoints_dir(run_dir)
-    writer = sharding.is_writer()
-    if writer:
-        root.mkdir(parents=True, exist_ok=True)
-        for stale in root.glob(PARTIAL_PREFIX + "*"):
-            shutil.rmtree(stale, ignore_errors=True)
-
+def _paths_and_leaves(state) -> list[tuple[str, Any]]:
     flat, _ = jax.tree_util.tree_flatten_with_path(state)
-    paths_and_leaves = [(jax.tree_util.keystr(p), _as_array(x)) for p, x in flat]
-    manifest = {
+    return [(jax.tree_util.keystr(p), _as_array(x)) for p, x in flat]
+
+
+def _manifest(step: int, paths_and_leaves: list[tuple[str, Any]]) -> dict:
+    return {
         "format_version": FORMAT_VERSION,
         "step": step,
         "leaves": [
@@ -166,56 +204,76 @@ def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
             for path, leaf in paths_and_leaves
         ],
     }
-    arrays = {
+
+
+def _stored_arrays(paths_and_leaves: list[tuple[str, Any]]) -> dict:
+    return {
         _leaf_name(i): jax.random.key_data(leaf) if _is_key(leaf) else leaf
         for i, (_, leaf) in enumerate(paths_and_leaves)
     }
 
-    partial = root / f"{PARTIAL_PREFIX}{step}-{_shared_token()}"
+
+def _remove_unfinished(root: Path) -> None:
+    """Delete what killed or failed saves left in `root`: orbax's temporary steps (a save of the same
+    step would find its name taken) and the partial directories of saves from before the manager."""
+    if not root.is_dir():
+        return
+    leftovers = [Path(p.get()) for p in ocp.path.step.all_temporary_paths(root)]
+    for path in [*leftovers, *root.glob(EARLIER_PARTIAL_PREFIX + "*")]:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _orbax_tracebacks_unlogged():
+    """Orbax's threads log a failed write with its traceback before the save raises it; `save`
+    raises it as one CheckpointWriteError with the traceback chained, so a full disk reads as one line."""
+    orbax_logger = logging.getLogger("absl")
+
+    def without_traceback(record: logging.LogRecord) -> bool:
+        return record.exc_info is None
+
+    orbax_logger.addFilter(without_traceback)
+    try:
+        yield
+    finally:
+        orbax_logger.removeFilter(without_traceback)
+
+
+def save(run_dir, step: int, state, config: dict, keep: int = 2) -> Path:
+    """Write `state` and `config` as `run_dir/checkpoints/<step>/`; keep only the newest `keep` checkpoints.
+
+    The steps beyond the `keep` highest are deleted once the new one is committed. Saving a step that
+    exists replaces it: the old one is deleted first, as orbax never writes over a step. What killed
+    saves left behind is removed first. Returns the checkpoint's directory.
+    """
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    step = int(step)
+    if step < 0:
+        raise ValueError(f"step must be >= 0, got {step}")
+    config_json = json.loads(json.dumps(config))  # fails early on a config that JSON cannot hold
+    paths_and_leaves = _paths_and_leaves(state)
+    items = {CONFIG: ocp.args.JsonSave(config_json), MANIFEST: ocp.args.JsonSave(_manifest(step, paths_and_leaves))}
+    if paths_and_leaves:  # orbax refuses an empty tree; a state without leaves is all in the manifest
+        items[STATE] = ocp.args.StandardSave(_stored_arrays(paths_and_leaves))
+
+    root = _checkpoints_dir(run_dir)
     final = root / str(step)
+    writer = sharding.is_writer()
     try:
         if writer:
-            partial.mkdir()
-        sharding.barrier(f"checkpoint {step}: partial directory made")
-        if arrays:  # orbax refuses an empty tree; a state without leaves is all in the manifest
-            with ocp.StandardCheckpointer() as checkpointer:
-                checkpointer.save(partial / STATE, arrays)
-                checkpointer.wait_until_finished()
-        if writer:
-            _write_json(partial / CONFIG_FILE, config_json)
-            _write_json(partial / MANIFEST_FILE, manifest)
+            _remove_unfinished(root)
+        with _orbax_tracebacks_unlogged(), _manager(root, keep) as manager:
+            if step in manager.all_steps():
+                manager.delete(step)
+            manager.save(step, args=ocp.args.Composite(**items), force=True)
     except BaseException as error:
         if writer:
-            shutil.rmtree(partial, ignore_errors=True)
+            _remove_unfinished(root)
         if isinstance(error, Exception):  # orbax and tensorstore raise many types for a failed write
             raise CheckpointWriteError(getattr(error, "errno", None), _reason(error), str(final)) from error
         raise
-
-    if writer:
-        _commit(root, partial, final, step, keep, run_dir)
-    sharding.barrier(f"checkpoint {step}: committed")
     return final
-
-
-def _shared_token() -> str:
-    """A fresh name suffix, the same on every process (process 0's)."""
-    return f"{int(multihost_utils.broadcast_one_to_all(np.uint32(uuid.uuid4().int % 2**32))):08x}"
-
-
-def _commit(root: Path, partial: Path, final: Path, step: int, keep: int, run_dir) -> None:
-    """Rename `partial` to `final` (the commit), then drop all but the newest `keep` checkpoints."""
-    replaced = None
-    if final.exists():
-        replaced = root / f"{PARTIAL_PREFIX}{step}-replaced-{uuid.uuid4().hex[:8]}"
-        os.rename(final, replaced)
-    os.rename(partial, final)
-    _fsync_dir(root)
-    if replaced is not None:
-        shutil.rmtree(replaced, ignore_errors=True)
-
-    others = [s for s in complete_steps(run_dir) if s != step]
-    for old in others[: max(0, len(others) - (keep - 1))]:
-        shutil.rmtree(root / str(old), ignore_errors=True)
 
 
 def _reason(error: Exception) -> str:
@@ -225,10 +283,6 @@ def _reason(error: Exception) -> str:
         return error.strerror
     first_line = str(error).splitlines()[0][:300] if str(error) else ""
     return f"{type(error).__name__}: {first_line}"
-
-
-def _leaf_name(i: int) -> str:
-    return f"leaf_{i:06d}"
 
 
 def _flatten_dict(d: dict, prefix: str = "") -> dict:
@@ -269,7 +323,8 @@ def config_differences(
     ]
 
 
-def _read_json(path: Path, step_dir: Path):
+def _read_item(step_dir: Path, item: str):
+    path = _item_file(step_dir, item)
     try:
         with open(path) as f:
             return json.load(f)
@@ -291,10 +346,12 @@ def _step_dir(run_dir, step: int | None) -> tuple[Path, int]:
 def load_config(run_dir, step: int | None = None) -> dict:
     """The config stored with a checkpoint (the newest when `step` is None)."""
     step_dir, _ = _step_dir(run_dir, step)
-    return _read_json(step_dir / CONFIG_FILE, step_dir)
+    return _read_item(step_dir, CONFIG)
 
 
-def _structure_errors(stored: list[dict], expected: list[dict]) -> list[str]:
+def _manifest_differences(stored: list[dict], expected: list[dict]) -> list[str]:
+    """How the leaves a checkpoint's manifest lists differ from those of the state restored into: the
+    tree paths that only one has, else each leaf of another shape or dtype. Empty when they fit."""
     if [e["path"] for e in stored] != [e["path"] for e in expected]:
         only_stored = sorted({e["path"] for e in stored} - {e["path"] for e in expected})
         only_expected = sorted({e["path"] for e in expected} - {e["path"] for e in stored})
@@ -331,6 +388,20 @@ def _fits(array, target: jax.ShapeDtypeStruct) -> bool:
     return array is not None and (array.shape, array.dtype) == (target.shape, target.dtype)
 
 
+def _read_arrays(step_dir: Path, step: int, targets: dict) -> dict:
+    """The stored leaves of checkpoint `step`, read by orbax into `targets`."""
+    try:
+        with _manager(step_dir.parent) as manager:
+            restored = manager.restore(step, args=ocp.args.Composite(**{STATE: ocp.args.StandardRestore(targets)}))
+    except Exception as e:  # orbax and tensorstore raise many types for missing or damaged files
+        raise CheckpointError(f"checkpoint {step_dir}: cannot read {STATE}/: {_reason(e)}") from e
+    arrays = restored[STATE]
+    bad = [n for n, t in targets.items() if not _fits(arrays.get(n), t)]
+    if bad:
+        raise CheckpointError(f"checkpoint {step_dir}: {STATE}/ holds wrong arrays for {bad[:5]}")
+    return arrays
+
+
 def restore(
     run_dir,
     like,
@@ -349,14 +420,14 @@ def restore(
     stored config may lack those of `added` and hold those of `removed` (see `config_differences`).
     """
     step_dir, step = _step_dir(run_dir, step)
-    if not _is_complete(step_dir):
-        missing = [n for n in (CONFIG_FILE, MANIFEST_FILE) if not (step_dir / n).is_file()]
+    missing = _missing_files(step_dir)
+    if missing:
         raise CheckpointError(f"checkpoint {step_dir} is incomplete: missing {', '.join(missing)}")
-    differences = config_differences(_read_json(step_dir / CONFIG_FILE, step_dir), config, ignore, added, removed)
+    differences = config_differences(_read_item(step_dir, CONFIG), config, ignore, added, removed)
     if differences:
         raise CheckpointMismatch(f"checkpoint {step_dir} was written with another config: " + "; ".join(differences))
 
-    manifest = _read_json(step_dir / MANIFEST_FILE, step_dir)
+    manifest = _read_item(step_dir, MANIFEST)
     try:
         stored = manifest["leaves"]
         expected_version = manifest["format_version"] == FORMAT_VERSION
@@ -371,23 +442,14 @@ def restore(
     like_leaves = [_as_array(x) for _, x in flat]
     expected = [_leaf_entry(jax.tree_util.keystr(p), x) for (p, _), x in zip(flat, like_leaves)]
     try:
-        errors = _structure_errors(stored, expected)
+        errors = _manifest_differences(stored, expected)
         if not errors:
             targets = {_leaf_name(i): _target(entry, x) for i, (entry, x) in enumerate(zip(stored, like_leaves))}
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {step_dir}: malformed {MANIFEST_FILE}: {e!r}") from e
     if errors:
         raise CheckpointError(f"checkpoint {step_dir} does not fit this state: " + "; ".join(errors))
-    arrays = {}
-    if targets:
-        try:
-            with ocp.StandardCheckpointer() as checkpointer:
-                arrays = checkpointer.restore(step_dir / STATE, targets)
-        except Exception as e:  # orbax and tensorstore raise many types for missing or damaged files
-            raise CheckpointError(f"checkpoint {step_dir}: cannot read {STATE}/: {_reason(e)}") from e
-        bad = [n for n, t in targets.items() if not _fits(arrays.get(n), t)]
-        if bad:
-            raise CheckpointError(f"checkpoint {step_dir}: {STATE}/ holds wrong arrays for {bad[:5]}")
+    arrays = _read_arrays(step_dir, step, targets) if targets else {}
 
     leaves = [
         jax.random.wrap_key_data(arrays[_leaf_name(i)], impl=entry["key_impl"])

@@ -1,8 +1,11 @@
-"""Run-directory checkpoints: bitwise round trip, keep-N, config mismatch, damaged and partial checkpoints."""
+"""Run-directory checkpoints: bitwise round trip, keep-N, config mismatch, damaged and partial checkpoints,
+and checkpoints from before orbax's CheckpointManager."""
 
 import dataclasses
 import enum
 import json
+import shutil
+from pathlib import Path
 from typing import Literal
 
 import jax
@@ -145,16 +148,17 @@ def test_damaged_checkpoints_raise_checkpoint_error(tmp_path):
         ckpt.restore(tmp_path, make_state(), CONFIG, step=6)
 
     ckpt.save(tmp_path, 7, make_state(), CONFIG, keep=5)
-    (tmp_path / "checkpoints" / "7" / "config.json").unlink()
+    (tmp_path / "checkpoints" / "7" / "config" / "config.json").unlink()
     assert ckpt.latest_step(tmp_path) == 6  # a checkpoint without its config is not complete
     with pytest.raises(ckpt.CheckpointError, match="missing config.json"):
         ckpt.restore(tmp_path, make_state(), CONFIG, step=7)
 
     ckpt.save(tmp_path, 8, make_state(), CONFIG, keep=5)
-    (tmp_path / "checkpoints" / "8" / "manifest.json").write_text('{"format_version": 1, "leaves": [{"path"')
+    manifest = tmp_path / "checkpoints" / "8" / "manifest" / "manifest.json"
+    manifest.write_text('{"format_version": 1, "leaves": [{"path"')
     with pytest.raises(ckpt.CheckpointError, match="cannot read manifest.json"):
         ckpt.restore(tmp_path, make_state(), CONFIG, step=8)
-    (tmp_path / "checkpoints" / "8" / "manifest.json").write_text('{"format_version": 1, "leaves": [{}]}')
+    manifest.write_text('{"format_version": 1, "leaves": [{}]}')
     with pytest.raises(ckpt.CheckpointError, match="malformed manifest.json"):
         ckpt.restore(tmp_path, make_state(), CONFIG, step=8)
 
@@ -162,19 +166,20 @@ def test_damaged_checkpoints_raise_checkpoint_error(tmp_path):
 def test_partial_directories_are_ignored_and_cleaned(tmp_path):
     ckpt.save(tmp_path, 5, make_state(5), CONFIG)
     root = tmp_path / "checkpoints"
-    # A crash while orbax wrote step 9 (its own tmp dir inside ours), one while we wrote step 8, and a
-    # half-copied step directory without config or manifest.
+    # A crash while orbax wrote step 9, two while a save from before the manager wrote steps 9 and 8
+    # (in its own partial directories), and a half-copied step directory without config or manifest.
+    (root / "9.orbax-checkpoint-tmp" / "state.orbax-checkpoint-tmp").mkdir(parents=True)
     (root / ".partial-9-abcd" / "state.orbax-checkpoint-tmp-1234").mkdir(parents=True)
     (root / ".partial-8-ef01" / "state").mkdir(parents=True)
     (root / ".partial-8-ef01" / "config.json").write_text(json.dumps(CONFIG))
-    (root / "9.orbax-checkpoint-tmp-99").mkdir()
     (root / "10" / "state").mkdir(parents=True)
     assert ckpt.latest_step(tmp_path) == 5
     restored, step = ckpt.restore(tmp_path, make_state(), CONFIG)
     assert step == 5 and bitwise_equal(restored, make_state(5))
-    ckpt.save(tmp_path, 6, make_state(6), CONFIG)
-    assert not list(root.glob(".partial-*"))
-    assert ckpt.latest_step(tmp_path) == 6
+    ckpt.save(tmp_path, 9, make_state(9), CONFIG)
+    assert not list(root.glob(".partial-*")) and not list(root.glob("*.orbax-checkpoint-tmp*"))
+    assert ckpt.latest_step(tmp_path) == 9
+    assert bitwise_equal(ckpt.restore(tmp_path, make_state(), CONFIG)[0], make_state(9))
 
 
 def test_empty_state_and_no_checkpoint(tmp_path):
@@ -220,5 +225,27 @@ def test_failed_save_leaves_previous_checkpoint_latest(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         ckpt.save(tmp_path, 2, make_state(2), CONFIG)
     assert ckpt.latest_step(tmp_path) == 1
-    assert not list((tmp_path / "checkpoints").glob(".partial-*"))
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["1"]  # nothing of step 2 is left
     assert bitwise_equal(ckpt.restore(tmp_path, make_state(), CONFIG)[0], make_state(1))
+
+
+# Written by `checkpoint.save` before it used orbax's CheckpointManager: `make_state(1)` at step 10
+# with CONFIG, its `config.json` and `manifest.json` beside `state/`.
+EARLIER_LAYOUT_RUN = Path(__file__).parent / "data" / "earlier_layout_run"
+
+
+def test_a_checkpoint_from_before_the_manager_restores_and_counts_among_the_kept(tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(EARLIER_LAYOUT_RUN, run_dir)
+    assert ckpt.latest_step(run_dir) == 10 and ckpt.load_config(run_dir) == CONFIG
+    restored, step = ckpt.restore(run_dir, make_state(2), CONFIG)
+    assert step == 10 and bitwise_equal(restored, make_state(1))
+    with pytest.raises(ckpt.CheckpointMismatch, match="seed: checkpoint 0, this run 1"):
+        ckpt.restore(run_dir, make_state(), CONFIG | {"seed": 1})
+
+    ckpt.save(run_dir, 20, make_state(3), CONFIG, keep=2)  # a resumed run's next checkpoint
+    assert ckpt.complete_steps(run_dir) == [10, 20]
+    assert bitwise_equal(ckpt.restore(run_dir, make_state(), CONFIG, step=10)[0], make_state(1))
+    ckpt.save(run_dir, 30, make_state(4), CONFIG, keep=2)
+    assert ckpt.complete_steps(run_dir) == [20, 30] and not (run_dir / "checkpoints" / "10").exists()
+    assert bitwise_equal(ckpt.restore(run_dir, make_state(), CONFIG)[0], make_state(4))

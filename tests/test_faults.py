@@ -137,10 +137,10 @@ def full_disk_for(monkeypatch, module, name: str) -> None:
 
 
 def failing_orbax_save(monkeypatch):
-    def save(*args, **kwargs):
+    async def save(*args, **kwargs):
         raise OSError(errno.ENOSPC, FULL)
 
-    monkeypatch.setattr(checkpoint.ocp.StandardCheckpointer, "save", save)
+    monkeypatch.setattr(checkpoint.ocp.StandardCheckpointHandler, "async_save", save)
 
 
 @pytest.mark.parametrize(

@@ -103,7 +103,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(whole, tmp_path, capsys
     assert final_state(broken) == before
 
     # A damaged checkpoint is refused by name, not with a traceback.
-    (broken / "checkpoints" / "40" / "manifest.json").write_text("{not json")
+    (broken / "checkpoints" / "40" / checkpoint.MANIFEST / checkpoint.MANIFEST_FILE).write_text("{not json")
     assert train.main([*ARGS, "--out", str(broken), "--env-steps", "40", "--resume"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.splitlines()[-1].startswith("error: ") and "manifest.json" in err
@@ -145,7 +145,8 @@ def forget_later_fields(run_dir: Path) -> None:
     """Make `run_dir` look written before `iteration.overlap_physics`, the `ADDED_FIELDS` and the
     provenance existed, those fields that hold their old value (a run with another value cannot
     predate its key), and while the `REMOVED_FIELDS` still existed, with values no profile had."""
-    for path in [run_dir / train.CONFIG_FILE, *(run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG_FILE}")]:
+    stored_configs = (run_dir / "checkpoints").glob(f"*/{checkpoint.CONFIG}/{checkpoint.CONFIG_FILE}")
+    for path in [run_dir / train.CONFIG_FILE, *stored_configs]:
         stored = json.loads(path.read_text())
         stored.pop(train.PROVENANCE, None)
         for dotted in REMOVED_FIELDS:
