@@ -1,4 +1,4 @@
-"""The one train state of R3L's learners, its builders, and save/restore.
+"""The one train state of R3L's learners and its builders (`r3l_jax.checkpoint` saves and restores it).
 
 `TrainState` holds, for the forward (task) policy and the perturbation controller, a `PolicyState`:
 its SAC agent, its own RND pair and VICE classifier where the method has them (the authors kept
@@ -17,7 +17,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import orbax.checkpoint as ocp
 from flax import struct
 
 from r3l_jax import counters, rnd, sac, vae, vice
@@ -275,20 +274,3 @@ def discounted_sum(rewards_after: jax.Array, valid: jax.Array, discount: float) 
     n-step return of Sutton and Barto (Eq. 7.1) less its bootstrap term. [n - 1, batch] -> [batch]."""
     weights = discount ** jnp.arange(1, rewards_after.shape[0] + 1, dtype=rewards_after.dtype)
     return jnp.sum(jnp.where(valid, weights[:, None] * rewards_after, 0.0), axis=0)
-
-
-def save(directory: str, state: TrainState) -> None:
-    """Write the whole train state (buffers, optimizer states, counters, key) with orbax.
-
-    Orbax writes into a temporary directory and renames it when complete, so a crash leaves no
-    half-written checkpoint. `directory` must not exist yet.
-    """
-    with ocp.StandardCheckpointer() as checkpointer:
-        checkpointer.save(directory, state)
-
-
-def restore(directory: str, like: TrainState) -> TrainState:
-    """Read a train state saved by `save`; `like` (e.g. a fresh `make_train_state`) gives its structure."""
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-    with ocp.StandardCheckpointer() as checkpointer:
-        return checkpointer.restore(directory, abstract)

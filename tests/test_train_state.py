@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from r3l_jax import counters, rnd, sac, vae, vice
+from r3l_jax import checkpoint, counters, rnd, sac, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
 from r3l_jax.networks import example_observation
@@ -69,8 +69,8 @@ def test_save_restore_gives_identical_actions(built, tmp_path):
     sac_update = jax.jit(ts.make_updates(networks, CONFIG).sac)
     sac_state, _ = sac_update(state.forward.sac, batch, jnp.ones(4), jax.random.key(2))
     state = state.replace(forward=state.forward.replace(sac=sac_state), env_steps=counters.add(state.env_steps, 7))
-    ts.save(str(tmp_path / "checkpoint"), state)
-    restored = ts.restore(str(tmp_path / "checkpoint"), make(jax.random.key(9)))
+    checkpoint.save(tmp_path, 7, state, {})
+    restored, _ = checkpoint.restore(tmp_path, make(jax.random.key(9)), {})
     act = jax.jit(
         lambda s, deterministic: sac.act(networks.sac, s, obs, jax.random.key(3), deterministic),
         static_argnums=1,
