@@ -11,11 +11,13 @@
 Each run lives in `<out>/<task>/<method>/` (see `experiments.train`); a reset controller on a task with
 several reset states (the free object's three, which the paper averages) runs once toward each, in
 `<out>/<task>/<method>/reset_goal_<K>/`. `<out>/sweep.json` records the sweep's arguments, so a
-directory holding another sweep is refused. `--env-steps` (default: each task's budget in the
-profile) is a run's length, not its identity: a resumed sweep may raise it, and every run that has
-finished fewer steps goes on from its last checkpoint (on an accelerator lent for minutes at a time,
-a sweep can grow in chunks). The figures are written at the end. The sweep prints its plan first
-(`plan_text`), and `--plan` prints it alone.
+directory holding another sweep is refused. The methods with a VAE pretrain the same one for a task
+and seed, so the first run stores it in `<out>/vae_cache/` (or `--vae-cache DIR`) and the others read
+it: the same parameters, bit for bit, without its images rendered or its steps trained again.
+`--env-steps` (default: each task's budget in the profile) is a run's length, not its identity: a
+resumed sweep may raise it, and every run that has finished fewer steps goes on from its last
+checkpoint (on an accelerator lent for minutes at a time, a sweep can grow in chunks). The figures
+are written at the end. The sweep prints its plan first (`plan_text`), and `--plan` prints it alone.
 Every run spreads its seeds over all visible devices (and hosts); process 0 writes the files.
 """
 
@@ -41,6 +43,8 @@ from r3l_jax import checkpoint, methods, sharding
 from r3l_jax.run_log import named_in_errors, replace_file, show_messages
 
 SWEEP_FILE = "sweep.json"
+# Where the sweep's runs keep the VAEs they pretrained, unless --vae-cache names another folder.
+VAE_CACHE_DIR = "vae_cache"
 FIGURES = ("4", "5", "7", "all")
 RESET_GOAL_KEY = train.FLAG_KEYS["reset_goal"]
 
@@ -256,6 +260,8 @@ def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
         check_sweep_record(out, plan.record, args.resume)
         write_sweep_record(out, plan.record)
         summaries, start = [], time.perf_counter()
+        # The sweep's methods with a VAE train the same one per task and seed: the first trains it.
+        vae_cache = out / VAE_CACHE_DIR if args.vae_cache is None else args.vae_cache
         for index, (run, config) in enumerate(zip(runs, plan.configs)):
             run_dir = run_directory(out, run)
             finished = finished_summary(run_dir, config.env_steps)
@@ -268,7 +274,9 @@ def run_sweep(args: argparse.Namespace, stop: Sequence[int] = ()) -> list[dict]:
             print(f"[{index + 1}/{len(runs)}] {run_name(run)} ({profile}, {args.seeds} seeds)", flush=True)
             resume = train.holds_files(run_dir)
             summaries.append(
-                train.train(config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos, stop)
+                train.train(
+                    config, args.seeds, run_dir, resume, None, not args.no_progress, args.videos, stop, vae_cache
+                )
             )
             elapsed = time.perf_counter() - start
             print(f"  finished in {elapsed:.0f} s of the sweep so far", flush=True)

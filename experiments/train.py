@@ -4,6 +4,7 @@
     python -m experiments.train ... --resume                 # continue an interrupted run
     python -m experiments.train --out runs/x --resume        # the same, with the rest read from its config.json
     python -m experiments.train ... --goal-images photos/    # your own goal photos for VICE
+    python -m experiments.train ... --vae-cache vaes/        # pretrain a VAE once for the methods that share it
 
 The run directory holds `config.json` (the resolved config, and under `provenance` the commit and
 library versions of each process that started or resumed the run), the cached goal examples and VAE
@@ -22,6 +23,7 @@ import argparse
 import contextlib
 import fcntl
 import functools
+import hashlib
 import json
 import logging
 import os
@@ -33,6 +35,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -72,6 +75,8 @@ SUMMARY_FILE = "summary.json"
 # a resume neither compares it nor reads it (a run started at one commit may go on at another).
 PROVENANCE = "provenance"
 LOCK_FILE = ".lock"
+# The layout of a VAE cache entry (`store_vae`); part of its identity, so a new layout never reads an old file.
+VAE_CACHE_FORMAT = 1
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 logger = logging.getLogger("r3l_jax")
@@ -370,8 +375,70 @@ def random_state_images(run_dir: Path, config: RunConfig, progress: bool = False
     )
 
 
-def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration, progress: bool) -> vae.VAEState:
-    """The frozen VAE every seed shares: trained on random-state images cached in the run directory."""
+def vae_identity(config: RunConfig) -> dict:
+    """Everything the pretrained VAE's parameters depend on: its images (task, size, contact model,
+    count and seed) and its network and training. Methods that differ in nothing else share it."""
+    c = config.iteration
+    return {
+        "format_version": VAE_CACHE_FORMAT,
+        "task": c.task,
+        "image_size": c.image_size,
+        "contacts": c.contacts,
+        "vae_images": config.vae_images,
+        "vae_steps": config.vae_steps,
+        "seed": config.seed,
+        "vae": checkpoint.config_to_dict(c.learner.vae),
+        "conv_impl": c.learner.conv_impl,
+        "conv_dtype": c.learner.conv_dtype,
+    }
+
+
+def vae_cache_entry(cache: Path, config: RunConfig) -> Path:
+    """The cache file of the VAE `config` pretrains: named by a digest of `vae_identity`."""
+    identity = json.dumps(vae_identity(config), sort_keys=True).encode()
+    return cache / f"vae-{config.iteration.task}-{hashlib.sha256(identity).hexdigest()[:16]}.msgpack"
+
+
+def cached_vae(entry: Path, like: vae.VAEState) -> vae.VAEState | None:
+    """The VAE stored in `entry` (None if there is none yet); a file that does not hold one is
+    named in a RunError, untouched."""
+    if not entry.exists():
+        return None
+    try:
+        stored = flax.serialization.from_bytes(like, entry.read_bytes())
+        fits = jax.tree.all(jax.tree.map(lambda x, y: (x.shape, x.dtype) == (y.shape, y.dtype), stored, like))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        fits, stored = False, error
+    if not fits:
+        problem = f" ({stored})" if isinstance(stored, Exception) else ": its arrays have other shapes"
+        raise RunError(f"{entry} does not hold this run's pretrained VAE{problem}; delete it to train the VAE again")
+    return stored
+
+
+def store_vae(entry: Path, config: RunConfig, state: vae.VAEState) -> None:
+    """Write `state` to `entry` whole (a temporary file renamed into place), its identity beside it."""
+    with named_in_errors(entry):
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        replace_file(entry.with_suffix(".json"), json.dumps(vae_identity(config), indent=1, sort_keys=True))
+        partial = entry.with_name(f".{entry.name}.{os.getpid()}")
+        try:
+            partial.write_bytes(flax.serialization.to_bytes(jax.device_get(state)))
+            os.replace(partial, entry)
+        finally:
+            partial.unlink(missing_ok=True)
+
+
+def pretrained_vae(
+    run_dir: Path, config: RunConfig, iteration: it.Iteration, progress: bool, cache: Path | None = None
+) -> vae.VAEState:
+    """The frozen VAE every seed shares: trained on random-state images cached in the run directory,
+    or read from `cache`, where a VAE trained with the same identity (`vae_identity`) was stored."""
+    entry = None if cache is None else vae_cache_entry(cache, config)
+    if entry is not None:
+        stored = cached_vae(entry, jax.eval_shape(lambda: vae.init(iteration.networks.vae, jax.random.key(0))))
+        if stored is not None:
+            logger.info("VAE pretrained before, read from %s", entry)
+            return sharding.from_process_0(stored)
     images = random_state_images(run_dir, config, progress)
     key_init, key_train = jax.random.split(jax.random.key(config.seed + 3_000_017))
     state = vae.init(iteration.networks.vae, key_init)
@@ -388,6 +455,8 @@ def pretrained_vae(run_dir: Path, config: RunConfig, iteration: it.Iteration, pr
     if not np.all(np.isfinite(loss)):
         raise RunError(f"VAE pretraining diverged (non-finite loss at step {int(np.argmin(np.isfinite(loss)))})")
     logger.info("VAE pretrained: loss %.1f -> %.1f", loss[0], loss[-1])
+    if entry is not None and sharding.is_writer():
+        store_vae(entry, config, state)
     return sharding.from_process_0(state)
 
 
@@ -488,18 +557,21 @@ def train(
     progress: bool = True,
     videos: int = 3,
     stop: Sequence[int] = (),
+    vae_cache: Path | None = None,
 ) -> dict:
     """Train the run in `run_dir` (on from its last checkpoint with `resume`); its summary.
 
     `stop` holds the signals received so far (`stop_signals`): once it holds one, the run saves its
     last finished cycle and raises Interrupted. A failed write raises RunError naming the file, the
-    checkpoints before it whole. Another process training in `run_dir` is refused (`held`).
+    checkpoints before it whole. Another process training in `run_dir` is refused (`held`). A VAE
+    method reads its pretrained VAE from the folder `vae_cache` when one with its identity is there,
+    and stores the one it trains there otherwise (`pretrained_vae`).
     """
     check_directory(run_dir)
     photos = goal_photos(config, goal_images)
     with held(run_dir):
         try:
-            return train_in_held_dir(config, seeds, run_dir, resume, photos, progress, videos, stop)
+            return train_in_held_dir(config, seeds, run_dir, resume, photos, progress, videos, stop, vae_cache)
         except OSError as error:
             last = checkpoint.latest_step(run_dir)
             kept = "there is no checkpoint yet" if last is None else f"checkpoint {last} is whole"
@@ -515,6 +587,7 @@ def train_in_held_dir(
     progress: bool,
     videos: int,
     stop: Sequence[int],
+    vae_cache: Path | None,
 ) -> dict:
     """`train`, in a run directory this process holds, with the user's goal photos read."""
     wanted = run_dict(config, seeds)
@@ -534,7 +607,7 @@ def train_in_held_dir(
         states, start = restored_states(run_dir, iteration, config, seeds, restored)
     else:
         uses_vae = config.iteration.method_spec.encoder == "vae"
-        vae_state = pretrained_vae(run_dir, config, iteration, show) if uses_vae else None
+        vae_state = pretrained_vae(run_dir, config, iteration, show, vae_cache) if uses_vae else None
         states, start = iteration.init(place.seed_keys(config.seed), place.per_seed(vae_state)), 0
     history = [*history, run_provenance(start)]
     write_config(run_dir, wanted, history)
@@ -607,6 +680,12 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="the run's first key (default 0)")
     parser.add_argument("--videos", type=int, default=3, help="evaluation GIFs of the final policy (0: none)")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--vae-cache",
+        type=Path,
+        metavar="DIR",
+        help="a folder of pretrained VAEs: a run reads the one its settings train from it, or stores it there",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -760,7 +839,15 @@ def main(argv=None) -> int:
         config, seeds = run_from_args(args)
         with stop_signals() as stop:
             summary = train(
-                config, seeds, Path(args.out), args.resume, args.goal_images, not args.no_progress, args.videos, stop
+                config,
+                seeds,
+                Path(args.out),
+                args.resume,
+                args.goal_images,
+                not args.no_progress,
+                args.videos,
+                stop,
+                args.vae_cache,
             )
     except Interrupted as interrupt:
         print(f"{interrupt}; resume with: {resume_command(args)}", file=sys.stderr)

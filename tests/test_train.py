@@ -319,3 +319,41 @@ def test_goal_images_for_a_state_method_are_refused(tmp_path):
         str(photos),
     ]
     assert train.main(args) == 1
+
+
+def smoke_config(method: str, *settings: str) -> train.RunConfig:
+    args = [*ARGS[:3], method, *ARGS[4:], "--out", "unused", *(a for s in settings for a in ("--set", s))]
+    return train.config_from_args(train.parse_args(args))
+
+
+def test_a_vae_pretrained_once_is_read_from_the_cache_by_another_method_bit_for_bit(tmp_path, monkeypatch):
+    cache, run_a, run_b = tmp_path / "vaes", tmp_path / "a", tmp_path / "b"
+    run_a.mkdir(), run_b.mkdir()
+    first = smoke_config("vice_vae")
+    trained = train.pretrained_vae(run_a, first, train.it.make_iteration(first.iteration, 1), False, cache)
+    (entry,) = cache.glob("*.msgpack")
+    assert json.loads(entry.with_suffix(".json").read_text()) == train.vae_identity(first)
+
+    def not_again(*_args, **_kwargs):
+        raise AssertionError("the cached VAE was trained again")
+
+    monkeypatch.setattr(train.vae, "pretrain", not_again)
+    monkeypatch.setattr(train.goal_data, "make_random_state_images", not_again)
+    second = smoke_config("r3l")
+    read = train.pretrained_vae(run_b, second, train.it.make_iteration(second.iteration, 1), False, cache)
+    for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(read), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert list(run_b.iterdir()) == []  # no images rendered for it
+    other = smoke_config("r3l", "iteration.learner.vae.learning_rate=0.002")
+    assert train.vae_cache_entry(cache, other) != entry
+
+
+def test_a_cache_entry_that_holds_no_vae_of_the_run_is_named_and_left_untouched(tmp_path):
+    config = smoke_config("vice_vae")
+    iteration = train.it.make_iteration(config.iteration, 1)
+    entry = train.vae_cache_entry(tmp_path, config)
+    for damage in (b"not a VAE", train.flax.serialization.to_bytes({"params": np.zeros(3)})):
+        entry.write_bytes(damage)
+        with pytest.raises(train.RunError, match="does not hold this run's pretrained VAE") as error:
+            train.pretrained_vae(tmp_path / "run", config, iteration, False, tmp_path)
+        assert str(entry) in str(error.value) and entry.read_bytes() == damage
