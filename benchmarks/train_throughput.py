@@ -123,10 +123,10 @@ def _per_seed(fn: Callable) -> Callable:
 
 def _classifier_steps_per_env_step(config: it.IterationConfig) -> float:
     """Classifier updates (all of a method's classifiers) per batched env step of the cycle."""
-    method = config.method_spec
-    classifiers = sum(role.extrinsic == "vice" for role in method.roles)
-    trainings = len(method.roles) if config.vice_cadence == "turn" else 1
-    return config.vice_steps * trainings * classifiers / (config.turn_length * len(method.roles))
+    turns = len(config.policies)
+    classifiers = sum(policy.owns_classifier for policy in config.policies)
+    trainings = sum(it.trains_classifiers_after(config, turn) for turn in range(turns))
+    return config.vice_steps * trainings * classifiers / (config.turn_length * turns)
 
 
 def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
@@ -178,8 +178,7 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
         parts["VICE training"] = _classifier_steps_per_env_step(config) * timed(
             _per_seed(classifier_step), state.train, keys
         )
-    role = config.method_spec.forward
-    update = ts.make_policy_update(networks, learner, replay, ts.RewardWeights(role.extrinsic_weight, role.rnd_weight))
+    update = iteration.parts.policy_updates["forward"]
     # The replay is read, not written: leaving it out of the outputs keeps a copy of it out of the time.
     policy_step = _per_seed(lambda p, k: update(p, k)[0].replace(replay=None))
     return {"renderer": env.renderer, "ms": parts, "task_policy_update_ms": timed(policy_step, forward, keys)}
@@ -316,7 +315,7 @@ def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict,
         f"{seeds:>5} {conv_name(conv):>38} parts of one env step, ms: {listed} (sum {sum(ms.values()):.2f}); "
         f"the whole task-policy update {parts['task_policy_update_ms']:.2f} (render: {parts['renderer']})"
     ]
-    steps_per_cycle = config.turn_length * len(config.method_spec.roles)
+    steps_per_cycle = config.turn_length * len(config.policies)
     for row in cycles:
         per_step = 1e3 * row["seconds_per_cycle"] / steps_per_cycle
         lines.append(

@@ -46,6 +46,7 @@ from r3l_jax.config import (
     state_obs_spec,
 )
 from r3l_jax.networks import example_observation
+from r3l_jax.policies import R3L_POLICIES
 from r3l_jax.replay import make_replay
 
 STATE_DIM = 32
@@ -169,11 +170,12 @@ def policy_update_case(name: str, config: Config, with_latent: bool) -> Case:
     step (Algorithm 1, k = 0). With `with_latent`, SAC reads the latents stored in replay."""
     networks = ts.make_networks(config, with_vae=False)
     replay = case_replay(config, with_latent)
-    update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0))
+    task_policy = R3L_POLICIES[0]
+    update = ts.make_policy_update(networks, config, replay, task_policy)
 
     def init(key):
         k_state, k_obs = jax.random.split(key)
-        state = ts.make_train_state(networks, config, replay, k_state, perturb=None, vae_state=None)
+        state = ts.make_train_state(networks, config, replay, k_state, policies=(task_policy,), vae_state=None)
         return state.forward.replace(replay=filled(replay, k_obs)), None
 
     return make_case(name, init, lambda policy, _, key: update(policy, key)[0])

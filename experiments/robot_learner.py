@@ -41,7 +41,7 @@ from flax import serialization, struct
 from envs import dclaw
 from experiments import train as sim_train
 from experiments.profiles import RESUMABLE_CHANGES, RunConfig
-from r3l_jax import checkpoint, counters, transport, vae, vice
+from r3l_jax import checkpoint, counters, policies, transport, vae, vice
 from r3l_jax import iteration as it
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config
@@ -79,7 +79,7 @@ def check_method(config: it.IterationConfig) -> None:
     method = config.method_spec
     if method.observation != "pixels" or method.resets != "none":
         raise LearnerError(f"{method.name} needs {method.observation} observations or resets, which a robot lacks")
-    if any(role.extrinsic == "true" for role in method.roles):
+    if any(policy.extrinsic == "true" for policy in config.policies):
         raise LearnerError(f"{method.name} learns from the true reward, which a robot does not know")
     if config.num_envs != 1 or config.handover_finger_reset:
         raise LearnerError("a robot is one env, with no handover finger reset")
@@ -134,24 +134,28 @@ def make_parts(config: RunConfig) -> Parts:
         num_envs=1,
         num_seeds=1 if c.shared_replay or method.second is None else 2,
     )
-    roles = tuple(name for name, _ in it.policy_roles(method))
+    roles = tuple(policy.name for policy in c.policies)
     return Parts(config, learner, networks, replay, roles)
 
 
+def turn_of(parts: Parts, seq: int) -> int:
+    """Which turn of its cycle transition `seq` falls in: the turns of H steps alternate, as in Algorithm 1."""
+    return (seq // parts.config.iteration.turn_length) % len(parts.roles)
+
+
 def acting_policy(parts: Parts, seq: int) -> str:
-    """Which policy acts on transition `seq`: the turns of H steps alternate, as in Algorithm 1."""
-    return parts.roles[(seq // parts.config.iteration.turn_length) % len(parts.roles)]
+    """Which policy acts on transition `seq`."""
+    return parts.roles[turn_of(parts, seq)]
 
 
 def init_state(parts: Parts, key: jax.Array, vae_state) -> LearnerState:
-    c, method = parts.config.iteration, parts.config.iteration.method_spec
+    c = parts.config.iteration
     train = ts.make_train_state(
         parts.networks,
         parts.learner,
         parts.replay,
         key,
-        forward=it.policy_learners(method.forward),
-        perturb=None if method.second is None else it.policy_learners(method.second),
+        policies=c.policies,
         vae_state=vae_state,
         shared_replay=c.shared_replay,
     )
@@ -193,8 +197,7 @@ def make_programs(parts: Parts) -> Programs:
     c, networks, replay = parts.config.iteration, parts.networks, parts.replay
     K = c.updates_per_step
     policy_updates = {
-        name: ts.make_policy_update(networks, parts.learner, replay, weights)
-        for name, weights in it.reward_weights(c).items()
+        policy.name: ts.make_policy_update(networks, parts.learner, replay, policy) for policy in c.policies
     }
     vice_update = None if networks.vice is None else vice.make_update(networks.vice, parts.learner)
 
@@ -214,7 +217,7 @@ def make_programs(parts: Parts) -> Programs:
 
     def end_turn(state: LearnerState, next_raw: dict, name: str) -> LearnerState:
         observations = jax.tree.map(lambda b, x: b.at[-1].set(x), state.segment.observations, seen(state, next_raw))
-        owner = name if getattr(state.train, name).replay is not None else "forward"
+        owner = it.replay_owner(state.train, name)
         policy = getattr(state.train, owner)
         policy = policy.replace(replay=replay.add(policy.replay, observations, state.segment.transitions))
         return state.replace(train=state.train.replace(**{owner: policy}))
@@ -323,11 +326,11 @@ class Learner:
         self.held = seq
         if int(it.replay_of(self.state.train, name).num_segments) > 0:
             self.state, metrics = p.update[name](self.state)
-            self.metrics.update({f"{name}/{key}": value for key, value in metrics.items()})
+            prefix = policies.METRICS_PREFIXES[name]
+            self.metrics.update({f"{prefix}/{key}": value for key, value in metrics.items()})
         if seq % H == H - 1:
             self.state = p.end_turn[name](self.state, message["next_obs"])
-            last_of_cycle = name == self.parts.roles[-1]
-            if self.parts.networks.vice is not None and (c.vice_cadence == "turn" or last_of_cycle):
+            if it.trains_classifiers_after(c, turn_of(self.parts, seq)):
                 for _ in range(c.vice_steps):
                     self.state, vice_metrics = p.classifiers(self.state, self.goals)
                     self.metrics.update(vice_metrics)

@@ -29,6 +29,7 @@ import enum
 import json
 import logging
 import os
+import re
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
@@ -349,9 +350,28 @@ def load_config(run_dir, step: int | None = None) -> dict:
     return _read_item(step_dir, CONFIG)
 
 
+# Attributes of the state renamed since checkpoints were first written, old name -> new: a stored
+# leaf path is read under today's names, so the run directories made before a rename still resume.
+# The train state's second policy was `perturb` whatever its role.
+RENAMED_ATTRIBUTES = {"perturb": "second"}
+
+
+def _current_path(path: str) -> str:
+    """A stored leaf path (`jax.tree_util.keystr`: `.attribute`, `['key']`, `[index]`) with its
+    renamed attributes under today's names; what brackets hold is data and stays as it is."""
+
+    def rename(match: re.Match) -> str:
+        attribute = match[1]
+        return match[0] if attribute is None else "." + RENAMED_ATTRIBUTES.get(attribute, attribute)
+
+    return re.sub(r"\[[^\]]*\]|\.(\w+)", rename, path)
+
+
 def _manifest_differences(stored: list[dict], expected: list[dict]) -> list[str]:
-    """How the leaves a checkpoint's manifest lists differ from those of the state restored into: the
-    tree paths that only one has, else each leaf of another shape or dtype. Empty when they fit."""
+    """How the leaves a checkpoint's manifest lists (read under today's names) differ from those of
+    the state restored into: the tree paths that only one has, else each leaf of another shape or
+    dtype. Empty when they fit."""
+    stored = [{**e, "path": _current_path(e["path"])} for e in stored]
     if [e["path"] for e in stored] != [e["path"] for e in expected]:
         only_stored = sorted({e["path"] for e in stored} - {e["path"] for e in expected})
         only_expected = sorted({e["path"] for e in expected} - {e["path"] for e in stored})

@@ -27,6 +27,12 @@ benchmarks/results/decisions_without_raw_output.md). The per-step cut stays as `
 the same pure functions compiled one env step at a time and driven from Python, the structure of
 the authors' loop, which the benchmark measures against.
 
+How the code is laid out: each piece of the cycle (`env_step`, `update_policy`, `begin_turn`,
+`end_turn`, `classifier_training_step`, ...) is a module function of the build's static `Parts` and
+the run state. `run_cycle` is the cycle's control flow, written once; `traced_pieces` runs it as
+the one program (its repeats `lax.scan`s), `compiled_pieces` as the per-step cut (each piece
+compiled alone, its repeats Python loops).
+
 Deviations from the authors' code (kept as options where they change results): one replay D
 shared by both policies, as Algorithm 1 says (`shared_replay=False`: one pool per policy, VICE
 negatives from the task policy's pool, as the code did); n_VICE classifier steps after every turn
@@ -51,6 +57,7 @@ from envs import dclaw
 from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, ObsSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.policies import PolicySpec, policy_specs
 from r3l_jax.replay import Replay, ReplayState, make_replay
 
 # The authors' frozen VAE per task (latent size, beta): facts section 4.5.
@@ -128,14 +135,19 @@ class IterationConfig:
             weights = getattr(self, name)
             if len(weights) != 2 or not all(np.isfinite(w) for w in weights):
                 raise ValueError(f"{name} must be two finite numbers (task policy, second policy), got {weights}")
-        for name, weights in reward_weights(self).items():
-            if weights.extrinsic == 0 and weights.rnd == 0:
-                policy = "task" if name == "forward" else "second"
-                raise ValueError(f"the reward weights leave the {policy} policy of {self.method} no reward")
+        for policy in self.policies:
+            if policy.extrinsic_weight == 0 and policy.rnd_weight == 0:
+                which = "task" if policy.name == "forward" else policy.name
+                raise ValueError(f"the reward weights leave the {which} policy of {self.method} no reward")
 
     @property
     def method_spec(self) -> methods.Method:
         return methods.get(self.method)
+
+    @property
+    def policies(self) -> tuple[PolicySpec, ...]:
+        """The method's policies with this run's reward weights on them."""
+        return policy_specs(self.method_spec, self.extrinsic_weights, self.rnd_weights)
 
     @property
     def rewards_read_latent(self) -> bool:
@@ -195,66 +207,24 @@ class GoalExamples:
     second: dict | None
 
 
-# Compared and hashed by identity: `make_iteration` hands out one per build, and the evaluation
-# builders below cache their jitted programs on it.
 @dataclasses.dataclass(frozen=True, eq=False)
-class Iteration:
-    """The built program. `init(key, vae_state)` and `cycle(states, goals)` take and return
-    seed-batched states, each device of `placement.mesh` holding its own seeds (`r3l_jax.sharding`),
-    which `placement` places and gathers; `cycle` donates its input."""
+class Parts:
+    """What one build of the iteration is made of, static: every piece below takes it as its first
+    argument, so each can be traced, compiled or called alone."""
 
     config: IterationConfig
-    placement: sharding.Placement
+    env: envs.Env  # the envs of the seeds one device maps, E of each
     learner: Config
-    env: envs.Env
     networks: ts.Networks
     replay: Replay
-    observe: Callable[[envs.State, Any], dict]
-    init: Callable[[jax.Array, Any], RunState]
-    cycle: Callable[[RunState, GoalExamples], tuple[RunState, dict]]
-    env_steps_per_cycle: int
-    program: str
+    policy_updates: dict[str, Callable]  # policy name -> `train_state.make_policy_update`
+    vice_update: Callable | None
 
 
-def policy_roles(method: methods.Method) -> tuple[tuple[str, methods.PolicyRole], ...]:
-    # The second policy lives in the train state's `perturb` slot, whichever role it plays.
-    return (("forward", method.forward),) + (() if method.second is None else (("perturb", method.second),))
-
-
-def reward_weights(config: IterationConfig) -> dict[str, ts.RewardWeights]:
-    """Each policy's (c_ext, c_RND): the config's weights for the terms its method's role has."""
-    return {
-        name: ts.RewardWeights(extrinsic * role.extrinsic_weight, rnd * role.rnd_weight)
-        for (name, role), extrinsic, rnd in zip(
-            policy_roles(config.method_spec), config.extrinsic_weights, config.rnd_weights
-        )
-    }
-
-
-def _nothing_measured(dtype) -> Any:
-    return jnp.array(jnp.nan if jnp.issubdtype(dtype, jnp.floating) else 0, dtype)
-
-
-def _mean_metrics(metrics: dict) -> dict:
-    return jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
-
-
-def _prefixed(prefix: str, metrics: dict) -> dict:
-    return {f"{prefix}/{name}": value for name, value in metrics.items()}
-
-
-# Built programs are pure, so one process asking twice for the same one (a run resumed or extended
-# in place, the tests) gets the first, with its compiled executables.
-@functools.lru_cache(maxsize=16)
-def make_iteration(
-    config: IterationConfig, num_seeds: int, memory_bytes: int | None = None, mesh: Mesh | None = None
-) -> Iteration:
-    """Build the env, the learners and the seed-batched, jitted cycle for `config`, its seeds spread
-    over `mesh` (default: `sharding.seed_mesh(num_seeds)`, every visible device that fits)."""
+def build_parts(config: IterationConfig, seeds_per_device: int, memory_bytes: int | None = None) -> Parts:
+    """The env, the learners, the replay and the update functions of `config`, for the seeds one
+    device maps (`memory_bytes` bounds the replay: `replay.make_replay`)."""
     method = config.method_spec
-    mesh = sharding.seed_mesh(num_seeds) if mesh is None else mesh
-    # Each device steps, stores and sizes the buffers of its own seeds only.
-    seeds_per_device = sharding.seeds_per_device(num_seeds, mesh)
     env = envs.load(
         config.task,
         physics=config.physics,
@@ -266,235 +236,54 @@ def make_iteration(
     networks = ts.make_networks(
         learner, with_vice=method.uses_vice, with_rnd=method.uses_rnd, with_vae=method.encoder == "vae"
     )
-    H, E = config.turn_length, config.num_envs
-    stores_true_reward = any(role.extrinsic == "true" for role in method.roles)
-
-    def observe(env_state: envs.State, vae_state) -> dict:
-        """What the learners see of a batch of env states (and what the replay keeps)."""
-        if method.observation == "state":
-            return {"state": env_state.metrics["state_obs"]}
-        return learner_observation(config, networks, env_state.obs, vae_state)
-
-    def transition(next_env: envs.State, action: jax.Array) -> dict:
-        return {"action": action, **({"reward": next_env.reward} if stores_true_reward else {})}
-
+    E = config.num_envs
     example_env = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(0), E))
     example_vae = (
         jax.eval_shape(lambda key: vae.init(networks.vae, key), jax.random.key(0)) if method.encoder == "vae" else None
     )
-    one_obs = jax.eval_shape(observe, example_env, example_vae)
-    one_transition = jax.eval_shape(transition, example_env, jnp.zeros((E, env.action_size)))
+    one_obs = jax.eval_shape(functools.partial(observe, config, networks), example_env, example_vae)
+    one_transition = jax.eval_shape(functools.partial(transition, config), example_env, jnp.zeros((E, env.action_size)))
     replay = make_replay(
         jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), one_obs),
         jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), one_transition),
         capacity=config.replay_capacity,
-        segment_length=H,
+        segment_length=config.turn_length,
         num_envs=E,
         num_seeds=seeds_per_device * (1 if config.shared_replay or method.second is None else 2),
         memory_bytes=memory_bytes,
     )
-    roles = policy_roles(method)
     policy_updates = {
-        name: ts.make_policy_update(networks, learner, replay, weights)
-        for name, weights in reward_weights(config).items()
+        policy.name: ts.make_policy_update(networks, learner, replay, policy) for policy in config.policies
     }
     vice_update = None if networks.vice is None else vice.make_update(networks.vice, learner)
-
-    def init(key: jax.Array, vae_state) -> RunState:
-        key_train, key_env = jax.random.split(key)
-        train = ts.make_train_state(
-            networks,
-            learner,
-            replay,
-            key_train,
-            forward=policy_learners(method.forward),
-            perturb=None if method.second is None else policy_learners(method.second),
-            vae_state=vae_state,
-            shared_replay=config.shared_replay,
-        )
-        env_state = jax.vmap(env.reset)(jax.random.split(key_env, E))
-        segment = Segment(
-            jax.tree.map(lambda s: jnp.zeros((H + 1,) + s.shape, s.dtype), one_obs),
-            jax.tree.map(lambda s: jnp.zeros((H,) + s.shape, s.dtype), one_transition),
-        )
-        return RunState(train, env_state, segment, jnp.zeros((), jnp.int32))
-
-    def write(buffer: dict, index: jax.Array, item: dict) -> dict:
-        return jax.tree.map(lambda b, x: b.at[index].set(x), buffer, item)
-
-    def env_step(run: RunState, name: str) -> tuple[RunState, dict]:
-        """One batched env step of policy `name`, then its updates (Algorithm 1's inner loop)."""
-        train = run.train
-        key, key_act, key_update = jax.random.split(train.key, 3)
-        obs = observe(run.env, train.vae)
-        policy = getattr(train, name)
-        action = sac.act(networks.sac, policy.sac, obs, key_act)
-        buffer = replay_of(train, name)
-        ready = buffer.num_segments > 0  # updates start once one turn is stored (the authors: 50 samples)
-
-        keys = jax.random.split(key_update, config.updates_per_step)
-
-        def update(learners, may_start=True):
-            """`updates_per_step` updates once the replay holds a turn (before that, the learners
-            stay as they are, the losses read NaN, which the log keeps as no value, and the
-            non-finite flags False), and the loop's final count. The trip count reads `may_start`,
-            so the updates start only once it exists."""
-            trips = jnp.where(ready & may_start, config.updates_per_step, 0)
-
-            def one_update(carry):
-                count, learners, _ = carry
-                learners, metrics = policy_updates[name](learners, keys[count], replay_state=buffer)
-                return count + 1, learners, metrics
-
-            shapes = jax.eval_shape(one_update, (0, learners, None))[2]
-            no_metrics = jax.tree.map(lambda x: jnp.full(x.shape, _nothing_measured(x.dtype)), shapes)
-            count, learners, metrics = jax.lax.while_loop(
-                lambda carry: carry[0] < trips, one_update, (jnp.int32(0), learners, no_metrics)
-            )
-            return learners, metrics, count
-
-        learners = policy.replace(replay=None)  # the updates read the buffer, never write it
-        if config.overlap_physics:
-            # The updates read neither the action's outcome nor this step's transition, so they run
-            # between the physics' launch and its collection: the device updates while the C engine
-            # steps on a host thread. The data dependencies pin that order.
-            launched = jax.vmap(env.launch_step)(run.env, action)
-            learners, metrics, count = update(learners, jnp.all(jax.vmap(env.step_launched)(launched)))
-            next_env = jax.vmap(env.finish_step, in_axes=(0, None))(launched, count)
-        else:
-            next_env = jax.vmap(env.step)(run.env, action)
-            learners, metrics, _ = update(learners)
-        policy = learners.replace(replay=policy.replay)
-        segment = Segment(
-            write(run.segment.observations, run.turn_step, obs),
-            write(run.segment.transitions, run.turn_step, transition(next_env, action)),
-        )
-        train = train.replace(
-            **{name: policy},
-            key=key,
-            env_steps=counters.add(train.env_steps, E),
-            grad_steps=counters.add(train.grad_steps, jnp.where(ready, config.updates_per_step, 0)),
-        )
-        measures = {
-            f"train/{k}": jnp.mean(next_env.metrics[k].astype(jnp.float32))
-            for k in ("eval_measure", "success", "true_reward", "physics_diverged", "nan_action")
-        }
-        return RunState(train, next_env, segment, run.turn_step + 1), {**metrics, **measures}
-
-    def begin_turn(run: RunState, name: str) -> RunState:
-        if method.resets != "episodic":
-            return run.replace(env=reset_fingers(run.env)) if config.handover_finger_reset else run
-        if name != "forward":
-            return run
-        key, key_start, key_state = jax.random.split(run.train.key, 3)
-        starts = jax.vmap(env.task.sample_start)(jax.random.split(key_start, E))
-        env_state = jax.vmap(env.reset_to)(jax.random.split(key_state, E), starts)
-        return run.replace(env=env_state, train=run.train.replace(key=key))
-
-    def reset_fingers(env_state: envs.State) -> envs.State:
-        reset_action = jnp.broadcast_to(jnp.asarray(dclaw.RESET_ACTION), (E, env.action_size))
-        step = jax.vmap(env.step)
-        return jax.lax.fori_loop(0, config.handover_finger_reset, lambda _, s: step(s, reset_action), env_state)
-
-    def end_turn(run: RunState, name: str) -> RunState:
-        """The state the turn ended in completes the segment, which enters the policy's replay."""
-        train = run.train
-        observations = write(run.segment.observations, H, observe(run.env, train.vae))
-        owner = name if getattr(train, name).replay is not None else "forward"
-        policy = getattr(train, owner)
-        policy = policy.replace(replay=replay.add(policy.replay, observations, run.segment.transitions))
-        return run.replace(train=train.replace(**{owner: policy}), turn_step=jnp.zeros((), jnp.int32))
-
-    def vice_step(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-        train, metrics = classifiers_step(config, networks, learner, vice_update, replay, run.train, goals)
-        return run.replace(train=train), metrics
-
-    program = config.program
-
-    def seeds(fn: Callable, in_axes: int | tuple = 0) -> Callable:
-        return sharding.map_seeds(fn, mesh, in_axes)
-
-    has_vice = method.uses_vice and config.vice_steps > 0
-
-    if program == "cycle":
-
-        def train_classifiers(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-            run, metrics = jax.lax.scan(lambda r, _: vice_step(r, goals), run, None, length=config.vice_steps)
-            return run, _mean_metrics(metrics)
-
-        def one_cycle(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-            metrics, vice_metrics = {}, []
-            for name, _ in roles:
-                run = begin_turn(run, name)
-                run, turn = jax.lax.scan(lambda r, _, name=name: env_step(r, name), run, None, length=H)
-                metrics.update(_prefixed(name, _mean_metrics(turn)))
-                run = end_turn(run, name)
-                if has_vice and config.vice_cadence == "turn":
-                    run, turn_vice = train_classifiers(run, goals)
-                    vice_metrics.append(turn_vice)
-            if has_vice and config.vice_cadence == "cycle":
-                run, cycle_vice = train_classifiers(run, goals)
-                vice_metrics.append(cycle_vice)
-            if vice_metrics:
-                metrics.update(_mean_metrics(jax.tree.map(lambda *xs: jnp.stack(xs), *vice_metrics)))
-            return run, metrics
-
-        cycle = jax.jit(seeds(one_cycle, in_axes=(0, None)), donate_argnums=0)
-    else:
-        compiled_step = {
-            name: jax.jit(seeds(lambda r, name=name: env_step(r, name)), donate_argnums=0) for name, _ in roles
-        }
-        compiled_begin = {
-            name: jax.jit(seeds(lambda r, name=name: begin_turn(r, name)), donate_argnums=0) for name, _ in roles
-        }
-        compiled_end = {
-            name: jax.jit(seeds(lambda r, name=name: end_turn(r, name)), donate_argnums=0) for name, _ in roles
-        }
-        compiled_vice = jax.jit(seeds(vice_step, in_axes=(0, None)), donate_argnums=0)
-        stacked_mean = jax.jit(lambda ms: jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), axis=0), *ms))
-
-        def train_classifiers(run: RunState, goals: GoalExamples, steps: list) -> RunState:
-            for _ in range(config.vice_steps):
-                run, step_metrics = compiled_vice(run, goals)
-                steps.append(step_metrics)
-            return run
-
-        def cycle(run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
-            metrics, vice_metrics = {}, []
-            for name, _ in roles:
-                run = compiled_begin[name](run)
-                turn = []
-                for _ in range(H):
-                    run, step_metrics = compiled_step[name](run)
-                    turn.append(step_metrics)
-                metrics.update(_prefixed(name, stacked_mean(turn)))
-                run = compiled_end[name](run)
-                if has_vice and config.vice_cadence == "turn":
-                    run = train_classifiers(run, goals, vice_metrics)
-            if has_vice and config.vice_cadence == "cycle":
-                run = train_classifiers(run, goals, vice_metrics)
-            if vice_metrics:
-                metrics.update(stacked_mean(vice_metrics))
-            return run, metrics
-
-    return Iteration(
-        config=config,
-        placement=sharding.Placement(mesh, num_seeds),
-        learner=learner,
-        env=env,
-        networks=networks,
-        replay=replay,
-        observe=observe,
-        init=jax.jit(seeds(init)),
-        cycle=cycle,
-        env_steps_per_cycle=H * E * len(roles),
-        program=program,
-    )
+    return Parts(config, env, learner, networks, replay, policy_updates, vice_update)
 
 
-def policy_learners(role: methods.PolicyRole) -> ts.PolicyLearners:
-    """The reward learners a policy of `role` owns."""
-    return ts.PolicyLearners(vice=role.extrinsic == "vice", rnd=role.rnd)
+def _nothing_measured(dtype) -> Any:
+    return jnp.array(jnp.nan if jnp.issubdtype(dtype, jnp.floating) else 0, dtype)
+
+
+def _mean_metrics(metrics: dict) -> dict:
+    return jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
+
+
+def _mean_of(metrics: list[dict]) -> dict:
+    return jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), axis=0), *metrics)
+
+
+def _prefixed(prefix: str, metrics: dict) -> dict:
+    return {f"{prefix}/{name}": value for name, value in metrics.items()}
+
+
+def _write(buffer: dict, index: jax.Array, item: dict) -> dict:
+    return jax.tree.map(lambda b, x: b.at[index].set(x), buffer, item)
+
+
+def observe(config: IterationConfig, networks: ts.Networks, env_state: envs.State, vae_state) -> dict:
+    """What the learners see of a batch of env states (and what the replay keeps)."""
+    if config.method_spec.observation == "state":
+        return {"state": env_state.metrics["state_obs"]}
+    return learner_observation(config, networks, env_state.obs, vae_state)
 
 
 def learner_observation(config: IterationConfig, networks: ts.Networks, obs: dict, vae_state) -> dict:
@@ -509,10 +298,156 @@ def learner_observation(config: IterationConfig, networks: ts.Networks, obs: dic
     return obs
 
 
+def transition(config: IterationConfig, next_env: envs.State, action: jax.Array) -> dict:
+    """What the replay keeps of a step beside its observations: the action, and the true reward
+    where a policy learns from it."""
+    stores_true_reward = any(policy.extrinsic == "true" for policy in config.policies)
+    return {"action": action, **({"reward": next_env.reward} if stores_true_reward else {})}
+
+
+def init_run(parts: Parts, key: jax.Array, vae_state) -> RunState:
+    """A fresh run of one seed: its learners (with `vae_state`, the frozen VAE, or None), its envs
+    reset, an empty turn."""
+    config = parts.config
+    key_train, key_env = jax.random.split(key)
+    train = ts.make_train_state(
+        parts.networks,
+        parts.learner,
+        parts.replay,
+        key_train,
+        policies=config.policies,
+        vae_state=vae_state,
+        shared_replay=config.shared_replay,
+    )
+    env_state = jax.vmap(parts.env.reset)(jax.random.split(key_env, config.num_envs))
+    H, E = config.turn_length, config.num_envs
+    segment = Segment(
+        jax.tree.map(lambda s: jnp.zeros((H + 1, E) + s.shape, s.dtype), parts.replay.observation_spec),
+        jax.tree.map(lambda s: jnp.zeros((H, E) + s.shape, s.dtype), parts.replay.transition_spec),
+    )
+    return RunState(train, env_state, segment, jnp.zeros((), jnp.int32))
+
+
+def replay_owner(train: ts.TrainState, name: str) -> str:
+    """Which policy holds the buffer policy `name` learns from and adds to: its own, or the forward
+    policy's shared one."""
+    return name if getattr(train, name).replay is not None else "forward"
+
+
 def replay_of(train: ts.TrainState, name: str) -> ReplayState:
-    """The buffer policy `name` learns from: its own, or the forward policy's shared one."""
-    own = getattr(train, name).replay
-    return train.forward.replay if own is None else own
+    """The buffer policy `name` learns from."""
+    return getattr(train, replay_owner(train, name)).replay
+
+
+def holds_a_turn(buffer: ReplayState) -> jax.Array:
+    """Whether updates may start: once the buffer holds one turn (the authors: 50 samples)."""
+    return buffer.num_segments > 0
+
+
+def update_policy(
+    parts: Parts, name: str, learners: ts.PolicyState, buffer: ReplayState, key: jax.Array, may_start=True
+) -> tuple[ts.PolicyState, dict, jax.Array]:
+    """`updates_per_step` updates of policy `name`'s `learners` from `buffer` once it holds a turn
+    (before that, the learners stay as they are, the losses read NaN, which the log keeps as no
+    value, and the non-finite flags False), and the loop's final count. The trip count reads
+    `may_start`, so the updates start only once it exists."""
+    keys = jax.random.split(key, parts.config.updates_per_step)
+    trips = jnp.where(holds_a_turn(buffer) & may_start, parts.config.updates_per_step, 0)
+
+    def one_update(carry):
+        count, learners, _ = carry
+        learners, metrics = parts.policy_updates[name](learners, keys[count], replay_state=buffer)
+        return count + 1, learners, metrics
+
+    shapes = jax.eval_shape(one_update, (0, learners, None))[2]
+    no_metrics = jax.tree.map(lambda x: jnp.full(x.shape, _nothing_measured(x.dtype)), shapes)
+    count, learners, metrics = jax.lax.while_loop(
+        lambda carry: carry[0] < trips, one_update, (jnp.int32(0), learners, no_metrics)
+    )
+    return learners, metrics, count
+
+
+def env_step(parts: Parts, run: RunState, name: str) -> tuple[RunState, dict]:
+    """One batched env step of policy `name` written into the turn's segment, and its updates
+    (Algorithm 1's inner loop)."""
+    config, env = parts.config, parts.env
+    train = run.train
+    key, key_act, key_update = jax.random.split(train.key, 3)
+    obs = observe(config, parts.networks, run.env, train.vae)
+    policy = getattr(train, name)
+    action = sac.act(parts.networks.sac, policy.sac, obs, key_act)
+    buffer = replay_of(train, name)
+    learners = policy.replace(replay=None)  # the updates read the buffer, never write it
+    if config.overlap_physics:
+        # The updates read neither the action's outcome nor this step's transition, so they run
+        # between the physics' launch and its collection: the device updates while the C engine
+        # steps on a host thread. The data dependencies pin that order.
+        launched = jax.vmap(env.launch_step)(run.env, action)
+        may_start = jnp.all(jax.vmap(env.step_launched)(launched))
+        learners, metrics, count = update_policy(parts, name, learners, buffer, key_update, may_start)
+        next_env = jax.vmap(env.finish_step, in_axes=(0, None))(launched, count)
+    else:
+        next_env = jax.vmap(env.step)(run.env, action)
+        learners, metrics, _ = update_policy(parts, name, learners, buffer, key_update)
+    policy = learners.replace(replay=policy.replay)
+    segment = Segment(
+        _write(run.segment.observations, run.turn_step, obs),
+        _write(run.segment.transitions, run.turn_step, transition(config, next_env, action)),
+    )
+    updates = jnp.where(holds_a_turn(buffer), config.updates_per_step, 0)
+    train = train.replace(
+        **{name: policy},
+        key=key,
+        env_steps=counters.add(train.env_steps, config.num_envs),
+        grad_steps=counters.add(train.grad_steps, updates),
+    )
+    measures = {
+        f"train/{k}": jnp.mean(next_env.metrics[k].astype(jnp.float32))
+        for k in ("eval_measure", "success", "true_reward", "physics_diverged", "nan_action")
+    }
+    return RunState(train, next_env, segment, run.turn_step + 1), {**metrics, **measures}
+
+
+def reset_fingers(parts: Parts, env_state: envs.State) -> envs.State:
+    """`handover_finger_reset` steps commanding the claw's reset pose; the object stays where it is."""
+    env, config = parts.env, parts.config
+    reset_action = jnp.broadcast_to(jnp.asarray(dclaw.RESET_ACTION), (config.num_envs, env.action_size))
+    step = jax.vmap(env.step)
+    return jax.lax.fori_loop(0, config.handover_finger_reset, lambda _, s: step(s, reset_action), env_state)
+
+
+def begin_turn(parts: Parts, run: RunState, name: str) -> RunState:
+    """Before policy `name`'s turn: an episodic method's task policy starts from a fresh draw of
+    the task's starts; a reset-free one's claw moves to its reset pose with `handover_finger_reset`."""
+    config, env = parts.config, parts.env
+    if config.method_spec.resets != "episodic":
+        return run.replace(env=reset_fingers(parts, run.env)) if config.handover_finger_reset else run
+    if name != "forward":
+        return run
+    E = config.num_envs
+    key, key_start, key_state = jax.random.split(run.train.key, 3)
+    starts = jax.vmap(env.task.sample_start)(jax.random.split(key_start, E))
+    env_state = jax.vmap(env.reset_to)(jax.random.split(key_state, E), starts)
+    return run.replace(env=env_state, train=run.train.replace(key=key))
+
+
+def end_turn(parts: Parts, run: RunState, name: str) -> RunState:
+    """The state the turn ended in completes the segment, which enters the policy's replay."""
+    train = run.train
+    last = observe(parts.config, parts.networks, run.env, train.vae)
+    observations = _write(run.segment.observations, parts.config.turn_length, last)
+    owner = replay_owner(train, name)
+    policy = getattr(train, owner)
+    policy = policy.replace(replay=parts.replay.add(policy.replay, observations, run.segment.transitions))
+    return run.replace(train=train.replace(**{owner: policy}), turn_step=jnp.zeros((), jnp.int32))
+
+
+def classifier_training_step(parts: Parts, run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
+    """One step of every classifier of the run (`classifiers_step`)."""
+    train, metrics = classifiers_step(
+        parts.config, parts.networks, parts.learner, parts.vice_update, parts.replay, run.train, goals
+    )
+    return run.replace(train=train), metrics
 
 
 def classifiers_step(
@@ -524,22 +459,23 @@ def classifiers_step(
     train: ts.TrainState,
     goals: GoalExamples,
 ) -> tuple[ts.TrainState, dict]:
-    """One step of every classifier: `batch_size` goal examples against as many replay images."""
+    """One step of every classifier: `batch_size` goal examples against as many replay images (of a
+    train state, so the robot's learner takes it too)."""
     metrics = {}
-    roles = policy_roles(config.method_spec)
-    key, *keys = jax.random.split(train.key, 1 + len(roles))
+    policies = config.policies
+    key, *keys = jax.random.split(train.key, 1 + len(policies))
     batch = learner.vice.batch_size
-    for (name, role), step_key in zip(roles, keys):
-        if role.extrinsic != "vice":
+    for spec, step_key in zip(policies, keys):
+        if not spec.owns_classifier:
             continue
-        examples = goals.forward if role.goal == "task" else goals.second
+        examples = goals.forward if spec.goal == "task" else goals.second
         encode = goal_encoder(config, networks, train.vae)
-        policy = getattr(train, name)
+        policy = getattr(train, spec.name)
         classifier, step_metrics = classifier_step(
-            vice_update, policy.vice, examples, replay, replay_of(train, name), batch, step_key, encode
+            vice_update, policy.vice, examples, replay, replay_of(train, spec.name), batch, step_key, encode
         )
-        train = train.replace(**{name: policy.replace(vice=classifier)})
-        metrics.update(_prefixed(name, step_metrics))
+        train = train.replace(**{spec.name: policy.replace(vice=classifier)})
+        metrics.update(_prefixed(spec.metrics_prefix, step_metrics))
     return train.replace(key=key), metrics
 
 
@@ -571,12 +507,166 @@ def classifier_step(
     return vice_update(classifier, positives, negatives, key_update)
 
 
+def trains_classifiers_after(config: IterationConfig, turn: int) -> bool:
+    """Whether n_VICE classifier steps follow the cycle's turn number `turn`: every turn, or only
+    the last (`vice_cadence`); none in a method without a classifier, or with n_VICE = 0."""
+    if not config.method_spec.uses_vice or config.vice_steps == 0:
+        return False
+    return config.vice_cadence == "turn" or turn == len(config.policies) - 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Pieces:
+    """How the cycle's pieces run, for `run_cycle`: the piece functions above with the build's parts
+    bound, traced into one program (`traced_pieces`) or each compiled alone (`compiled_pieces`).
+    `repeat(step, run, n)` runs `step` (run -> (run, metrics)) n times and returns the final run
+    with the metrics' means over the n; `mean` is the mean of a list of metrics."""
+
+    begin_turn: Callable[[RunState, str], RunState]
+    env_step: Callable[[RunState, str], tuple[RunState, dict]]
+    end_turn: Callable[[RunState, str], RunState]
+    classifier_training_step: Callable[[RunState, GoalExamples], tuple[RunState, dict]]
+    repeat: Callable[[Callable, RunState, int], tuple[RunState, dict]]
+    mean: Callable[[list[dict]], dict]
+
+
+def run_cycle(config: IterationConfig, pieces: Pieces, run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
+    """One alternation cycle of `config`: each policy's turn of H env steps (each with its updates)
+    enters the replay, and the classifiers train after the turns `trains_classifiers_after` names.
+    Metrics: each turn's means under its policy's prefix, and the classifiers' means over their
+    trainings. Which piece runs when is decided here, how each runs by `pieces`."""
+    metrics, classifier_metrics = {}, []
+    for turn, policy in enumerate(config.policies):
+        run = pieces.begin_turn(run, policy.name)
+        step = functools.partial(pieces.env_step, name=policy.name)
+        run, turn_metrics = pieces.repeat(step, run, config.turn_length)
+        metrics.update(_prefixed(policy.metrics_prefix, turn_metrics))
+        run = pieces.end_turn(run, policy.name)
+        if trains_classifiers_after(config, turn):
+            run, trained = pieces.repeat(lambda r: pieces.classifier_training_step(r, goals), run, config.vice_steps)
+            classifier_metrics.append(trained)
+    if classifier_metrics:
+        metrics.update(pieces.mean(classifier_metrics))
+    return run, metrics
+
+
+def traced_pieces(parts: Parts) -> Pieces:
+    """The pieces as plain functions, for one program of the whole cycle: each repeat a `lax.scan`."""
+
+    def repeat(step: Callable, run: RunState, times: int) -> tuple[RunState, dict]:
+        run, metrics = jax.lax.scan(lambda r, _: step(r), run, None, length=times)
+        return run, _mean_metrics(metrics)
+
+    return Pieces(
+        begin_turn=functools.partial(begin_turn, parts),
+        env_step=functools.partial(env_step, parts),
+        end_turn=functools.partial(end_turn, parts),
+        classifier_training_step=functools.partial(classifier_training_step, parts),
+        repeat=repeat,
+        mean=_mean_of,
+    )
+
+
+def compiled_pieces(parts: Parts, mesh: Mesh) -> Pieces:
+    """Each piece its own jitted, seed-mapped program (one per policy where it depends on the
+    policy), each repeat a Python loop over calls of them: the structure of the authors' loop."""
+
+    def compiled(piece: Callable, in_axes: int | tuple = 0) -> Callable:
+        return jax.jit(sharding.map_seeds(piece, mesh, in_axes), donate_argnums=0)
+
+    def per_policy(piece: Callable) -> Callable:
+        programs = {
+            policy.name: compiled(functools.partial(piece, parts, name=policy.name)) for policy in parts.config.policies
+        }
+        return lambda run, name: programs[name](run)
+
+    mean = jax.jit(_mean_of)
+
+    def repeat(step: Callable, run: RunState, times: int) -> tuple[RunState, dict]:
+        metrics = []
+        for _ in range(times):
+            run, step_metrics = step(run)
+            metrics.append(step_metrics)
+        return run, mean(metrics)
+
+    return Pieces(
+        begin_turn=per_policy(begin_turn),
+        env_step=per_policy(env_step),
+        end_turn=per_policy(end_turn),
+        classifier_training_step=compiled(functools.partial(classifier_training_step, parts), in_axes=(0, None)),
+        repeat=repeat,
+        mean=mean,
+    )
+
+
+# Compared and hashed by identity: `make_iteration` hands out one per build, and the evaluation
+# builders below cache their jitted programs on it.
+@dataclasses.dataclass(frozen=True, eq=False)
+class Iteration:
+    """The built program. `init(key, vae_state)` and `cycle(states, goals)` take and return
+    seed-batched states, each device of `placement.mesh` holding its own seeds (`r3l_jax.sharding`),
+    which `placement` places and gathers; `cycle` donates its input."""
+
+    parts: Parts
+    placement: sharding.Placement
+    init: Callable[[jax.Array, Any], RunState]
+    cycle: Callable[[RunState, GoalExamples], tuple[RunState, dict]]
+
+    @property
+    def config(self) -> IterationConfig:
+        return self.parts.config
+
+    @property
+    def env(self) -> envs.Env:
+        return self.parts.env
+
+    @property
+    def learner(self) -> Config:
+        return self.parts.learner
+
+    @property
+    def networks(self) -> ts.Networks:
+        return self.parts.networks
+
+    @property
+    def replay(self) -> Replay:
+        return self.parts.replay
+
+    @property
+    def program(self) -> str:
+        return self.config.program
+
+    @property
+    def env_steps_per_cycle(self) -> int:
+        return self.config.turn_length * self.config.num_envs * len(self.config.policies)
+
+
+# Built programs are pure, so one process asking twice for the same one (a run resumed or extended
+# in place, the tests) gets the first, with its compiled executables.
+@functools.lru_cache(maxsize=16)
+def make_iteration(
+    config: IterationConfig, num_seeds: int, memory_bytes: int | None = None, mesh: Mesh | None = None
+) -> Iteration:
+    """Build the env, the learners and the seed-batched, jitted cycle for `config`, its seeds spread
+    over `mesh` (default: `sharding.seed_mesh(num_seeds)`, every visible device that fits)."""
+    mesh = sharding.seed_mesh(num_seeds) if mesh is None else mesh
+    # Each device steps, stores and sizes the buffers of its own seeds only.
+    parts = build_parts(config, sharding.seeds_per_device(num_seeds, mesh), memory_bytes)
+    if config.program == "cycle":
+        one_program = functools.partial(run_cycle, config, traced_pieces(parts))
+        cycle = jax.jit(sharding.map_seeds(one_program, mesh, in_axes=(0, None)), donate_argnums=0)
+    else:
+        cycle = functools.partial(run_cycle, config, compiled_pieces(parts, mesh))
+    init = jax.jit(sharding.map_seeds(functools.partial(init_run, parts), mesh))
+    return Iteration(parts, sharding.Placement(mesh, num_seeds), init, cycle)
+
+
 def _policy_rollout(iteration: Iteration, env: envs.Env, train: ts.TrainState, key: jax.Array, starts: jax.Array):
     """The task policy's mean action for H steps from each of `starts`: the final env states and
     the qpos of every step, [H + 1, starts, nq]."""
 
     def step(env_state, _):
-        obs = iteration.observe(env_state, train.vae)
+        obs = observe(iteration.config, iteration.networks, env_state, train.vae)
         action = sac.act(iteration.networks.sac, train.forward.sac, obs, key, deterministic=True)
         next_state = jax.vmap(env.step)(env_state, action)
         return next_state, next_state.physics.qpos

@@ -20,7 +20,8 @@ from typing import Literal
 
 @dataclasses.dataclass(frozen=True)
 class PolicyRole:
-    """The rewards one policy learns from: r = c_ext * r_ext / s_ext + c_rnd * r_RND / s_RND.
+    """The rewards one policy learns from: r = c_ext * r_ext / s_ext + c_rnd * r_RND / s_RND, with
+    the run's weights c_ext and c_rnd (`r3l_jax.policies` joins the two).
 
     `extrinsic`: 'vice' (the logit of the policy's own goal classifier), 'true' (the task's
     ground-truth reward, the oracle) or 'none'. `goal`: whose goal the extrinsic term names, the
@@ -30,14 +31,6 @@ class PolicyRole:
     extrinsic: Literal["vice", "true", "none"]
     rnd: bool
     goal: Literal["task", "reset"] = "task"
-
-    @property
-    def extrinsic_weight(self) -> float:
-        return 0.0 if self.extrinsic == "none" else 1.0
-
-    @property
-    def rnd_weight(self) -> float:
-        return 1.0 if self.rnd else 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +51,7 @@ class Method:
             raise ValueError(f"{self.name}: the VAE encodes pixels; a state-observation method has none")
         if self.forward.goal != "task":
             raise ValueError(f"{self.name}: the task policy must learn toward the task's goal")
-        if not all(role.extrinsic_weight or role.rnd_weight for role in self.roles):
+        if not all(role.extrinsic != "none" or role.rnd for role in self.roles):
             raise ValueError(f"{self.name}: every policy needs a reward")
 
     @property

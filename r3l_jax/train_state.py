@@ -1,16 +1,16 @@
 """The one train state of R3L's learners and its builders (`r3l_jax.checkpoint` saves and restores it).
 
-`TrainState` holds, for the forward (task) policy and the perturbation controller, a `PolicyState`:
-its SAC agent, its own RND pair and VICE classifier where the method has them (the authors kept
-one of each per policy), its replay buffer and its reward normalisers. The frozen VAE, two
-overflow-safe counters and the rng key complete it. Which learners exist is data
-(`PolicyLearners`), so every method of the paper is one `make_train_state` call; absent learners
-are `None`, which is an empty pytree. The iteration adds the environment state beside it.
+`TrainState` holds, for the forward (task) policy and the second policy (R3L's perturbation
+controller or a reset controller), a `PolicyState`: its SAC agent, its own RND pair and VICE
+classifier where the method has them (the authors kept one of each per policy), its replay buffer
+and its reward normalisers. The frozen VAE, two overflow-safe counters and the rng key complete it.
+Which learners exist is data (each policy's `policies.PolicySpec`), so every method of the paper is
+one `make_train_state` call; absent learners are `None`, which is an empty pytree. The iteration
+adds the environment state beside it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -22,6 +22,7 @@ from flax import struct
 from r3l_jax import counters, rnd, sac, vae, vice
 from r3l_jax.config import Config
 from r3l_jax.gradients import any_nonfinite
+from r3l_jax.policies import R3L_POLICIES, PolicySpec
 from r3l_jax.replay import Replay, ReplayState
 from r3l_jax.running_stats import RunningMean, RunningScale, center, init_running_mean, init_running_scale, normalize
 
@@ -37,38 +38,15 @@ class PolicyState:
     extrinsic_reward_mean: RunningMean | None = None  # with `Config.extrinsic_reward_centering`
 
 
+# Field order is leaf order, which every checkpoint's layout follows: keep it.
 @struct.dataclass
 class TrainState:
     forward: PolicyState
-    perturb: PolicyState | None
+    second: PolicyState | None  # pi_1 of a method with two policies (`policies.SLOTS`)
     vae: vae.VAEState | None
     env_steps: counters.UInt64
     grad_steps: counters.UInt64
     key: jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class PolicyLearners:
-    """Which reward learners a policy owns: its VICE classifier, its RND pair."""
-
-    vice: bool
-    rnd: bool
-
-
-R3L_FORWARD = PolicyLearners(vice=True, rnd=True)
-R3L_PERTURB = PolicyLearners(vice=False, rnd=True)
-
-
-@dataclasses.dataclass(frozen=True)
-class RewardWeights:
-    """r = extrinsic * r_ext / s_ext + rnd * r_RND (Algorithm 1, with c_VICE and c_RND).
-
-    r_ext is the VICE logit when the policy has a classifier, else the true reward stored in the
-    replay under 'reward' (the oracle methods). R3L: forward (1, 1), perturbation (0, 1).
-    """
-
-    extrinsic: float
-    rnd: float
 
 
 class Networks(NamedTuple):
@@ -111,16 +89,18 @@ def make_updates(networks: Networks, config: Config) -> Updates:
 
 
 def make_policy_state(
-    networks: Networks, config: Config, replay: Replay | None, learners: PolicyLearners, key: jax.Array
+    networks: Networks, config: Config, replay: Replay | None, policy: PolicySpec, key: jax.Array
 ) -> PolicyState:
+    """A fresh state of `policy`'s learners: SAC and the reward learners it owns."""
     key_sac, key_rnd, key_vice = jax.random.split(key, 3)
-    for name, wanted, nets in (("vice", learners.vice, networks.vice), ("rnd", learners.rnd, networks.rnd)):
+    owned = (("vice", policy.owns_classifier, networks.vice), ("rnd", policy.owns_rnd, networks.rnd))
+    for name, wanted, nets in owned:
         if wanted and nets is None:
             raise ValueError(f"a policy needs {name}, but make_networks was called without it")
     return PolicyState(
         sac=sac.init(networks.sac, config, key_sac),
-        rnd=rnd.init(networks.rnd, config, key_rnd) if learners.rnd else None,
-        vice=vice.init(networks.vice, config, key_vice) if learners.vice else None,
+        rnd=rnd.init(networks.rnd, config, key_rnd) if policy.owns_rnd else None,
+        vice=vice.init(networks.vice, config, key_vice) if policy.owns_classifier else None,
         replay=None if replay is None else replay.init(),
         extrinsic_reward_scale=init_running_scale(),
         rnd_reward_scale=init_running_scale(),
@@ -134,23 +114,25 @@ def make_train_state(
     replay: Replay,
     key: jax.Array,
     *,
-    forward: PolicyLearners = R3L_FORWARD,
-    perturb: PolicyLearners | None = R3L_PERTURB,
+    policies: tuple[PolicySpec, ...] = R3L_POLICIES,
     vae_state: vae.VAEState | None = None,
     shared_replay: bool = False,
 ) -> TrainState:
-    """A fresh train state (R3L's learners by default). Pure in `key`, so `jax.vmap` over seeds works.
+    """A fresh train state of `policies` (`policies.policy_specs`; R3L's by default). Pure in `key`,
+    so `jax.vmap` over seeds works.
 
     `vae_state` is a pretrained VAE (`vae.pretrain`) to keep frozen, or None for no VAE.
     `shared_replay`: one buffer D for both policies, held by the forward policy (Algorithm 1);
     otherwise each policy has its own (the authors' code).
     """
-    key_forward, key_perturb, key_rest = jax.random.split(key, 3)
+    by_name = {policy.name: policy for policy in policies}
+    second = by_name.get("second")
+    key_forward, key_second, key_rest = jax.random.split(key, 3)
     return TrainState(
-        forward=make_policy_state(networks, config, replay, forward, key_forward),
-        perturb=None
-        if perturb is None
-        else make_policy_state(networks, config, None if shared_replay else replay, perturb, key_perturb),
+        forward=make_policy_state(networks, config, replay, by_name["forward"], key_forward),
+        second=None
+        if second is None
+        else make_policy_state(networks, config, None if shared_replay else replay, second, key_second),
         vae=vae_state,
         env_steps=counters.zero(),
         grad_steps=counters.zero(),
@@ -159,10 +141,10 @@ def make_train_state(
 
 
 def make_policy_update(
-    networks: Networks, config: Config, replay: Replay, weights: RewardWeights
+    networks: Networks, config: Config, replay: Replay, spec: PolicySpec
 ) -> Callable[..., tuple[PolicyState, dict]]:
     """`update(policy_state, key, replay_state=None) -> (policy_state, metrics)`:
-    Algorithm 1's per-env-step update of one policy.
+    Algorithm 1's per-env-step update of the policy `spec`, with its reward weights.
 
     Samples a batch from the policy's own replay (or from `replay_state`, a buffer it shares);
     computes the reward on the batch's current observations s_t with the current classifier (as
@@ -189,21 +171,21 @@ def make_policy_update(
         reward, after, metrics = jnp.zeros(batch_size), jnp.zeros((n_step - 1, batch_size)), {}
         extrinsic_scale, extrinsic_mean = policy.extrinsic_reward_scale, policy.extrinsic_reward_mean
         rnd_state, rnd_scale = policy.rnd, policy.rnd_reward_scale
-        if weights.extrinsic:
+        if spec.extrinsic_weight:
             extrinsic, extrinsic_after, extrinsic_scale, extrinsic_mean = extrinsic_rewards(
                 policy, vice_reward, batch, later, config
             )
-            reward, metrics["reward/extrinsic"] = reward + weights.extrinsic * extrinsic, jnp.mean(extrinsic)
+            reward, metrics["reward/extrinsic"] = reward + spec.extrinsic_weight * extrinsic, jnp.mean(extrinsic)
             if extrinsic_after is not None:
-                after = after + weights.extrinsic * extrinsic_after
+                after = after + spec.extrinsic_weight * extrinsic_after
         if policy.rnd is not None:
             intrinsic, intrinsic_after, rnd_state, rnd_scale, rnd_metrics = rnd_rewards(
                 policy, updates.rnd, rnd_error, batch, later, config
             )
-            reward, metrics["reward/rnd"] = reward + weights.rnd * intrinsic, jnp.mean(intrinsic)
+            reward, metrics["reward/rnd"] = reward + spec.rnd_weight * intrinsic, jnp.mean(intrinsic)
             metrics.update(rnd_metrics)
             if intrinsic_after is not None:
-                after = after + weights.rnd * intrinsic_after
+                after = after + spec.rnd_weight * intrinsic_after
         if later is not None:
             reward = reward + discounted_sum(after, later["valid"], config.sac.discount)
         sac_state, sac_metrics = updates.sac(policy.sac, batch, reward, key_sac)

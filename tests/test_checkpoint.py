@@ -1,5 +1,6 @@
-"""Run-directory checkpoints: bitwise round trip, keep-N, config mismatch, damaged and partial checkpoints,
-and checkpoints from before orbax's CheckpointManager."""
+"""Run-directory checkpoints: bitwise round trip, keep-N, config mismatch, damaged and partial
+checkpoints, checkpoints from before orbax's CheckpointManager, and fields renamed since a checkpoint
+was written."""
 
 import dataclasses
 import enum
@@ -15,6 +16,8 @@ import pytest
 from flax import struct
 
 from r3l_jax import checkpoint as ckpt
+from r3l_jax import counters
+from r3l_jax import train_state as ts
 from r3l_jax.config import Config
 
 
@@ -128,6 +131,42 @@ def test_shape_mismatch_is_checkpoint_error(tmp_path):
         ckpt.restore(tmp_path, wrong, CONFIG)
     with pytest.raises(ckpt.CheckpointError, match="tree differs"):
         ckpt.restore(tmp_path, {"x": jnp.zeros(3)}, CONFIG)
+
+
+@struct.dataclass
+class TrainStateBeforeTheRename:
+    """`train_state.TrainState` as the checkpoints of runs made before its second policy's field
+    was `second` hold it: the same fields in the same order, the second one named `perturb`."""
+
+    forward: dict
+    perturb: dict | None
+    vae: None
+    env_steps: counters.UInt64
+    grad_steps: counters.UInt64
+    key: jax.Array
+
+
+def test_a_checkpoint_whose_second_policy_is_named_perturb_restores_into_second(tmp_path):
+    def policy(seed: int) -> dict:
+        # A dict key of the old name is data, not the field: it stays as it is.
+        return {"sac": jnp.arange(3.0) + seed, "perturb": jnp.full(2, seed, jnp.int32)}
+
+    five = counters.add(counters.zero(), 5)
+    old = TrainStateBeforeTheRename(policy(1), policy(2), None, five, counters.zero(), jax.random.key(4))
+    ckpt.save(tmp_path, 3, old, CONFIG)
+    stored = json.loads((tmp_path / "checkpoints" / "3" / "manifest.json").read_text())["leaves"]
+    assert [leaf["path"] for leaf in stored if "perturb" in leaf["path"]] == [
+        ".forward['perturb']",
+        ".perturb['perturb']",
+        ".perturb['sac']",
+    ]
+    like = ts.TrainState(policy(0), policy(0), None, counters.zero(), counters.zero(), jax.random.key(0))
+    restored, _ = ckpt.restore(tmp_path, like, CONFIG)
+    assert bitwise_equal(restored.second, old.perturb) and bitwise_equal(restored.forward, old.forward)
+    assert counters.to_int(restored.env_steps) == 5 and bitwise_equal(restored.key, old.key)
+    # Only the renamed field is read under its new name: any other tree is still refused.
+    with pytest.raises(ckpt.CheckpointError, match="tree differs"):
+        ckpt.restore(tmp_path, {"forward": policy(0), "second": policy(0)}, CONFIG)
 
 
 # Orbax's failed async reads sometimes leave an "Event loop is closed" callback behind; it is noise, not a fault.

@@ -2,6 +2,7 @@
 program cuts agree, evaluation leaves training alone, and episodic resets happen at turn starts."""
 
 import dataclasses
+import functools
 import logging
 import re
 
@@ -14,7 +15,6 @@ from envs import dclaw
 from envs import goals as goal_data
 from r3l_jax import counters, methods, vae
 from r3l_jax import iteration as it
-from r3l_jax import train_state as ts
 from r3l_jax.config import tiny
 
 SEEDS, H = 2, 3
@@ -108,7 +108,7 @@ def test_every_method_runs_with_finite_metrics(name, examples):
     assert counters.to_int(jax.tree.map(lambda x: x[0], state.train.env_steps)) == 2 * iteration.env_steps_per_cycle
     # One buffer D (Algorithm 1) holds every turn of both policies.
     assert np.all(np.asarray(state.train.forward.replay.num_segments) == (4 if two_policies else 2))
-    assert not two_policies or state.train.perturb.replay is None
+    assert not two_policies or state.train.second.replay is None
     # An episodic method draws a fresh start before every task turn, so its episode counter is one
     # cycle's steps after the second cycle; a reset-free env has counted both cycles.
     episodic = methods.get(name).resets == "episodic"
@@ -129,7 +129,7 @@ def test_each_program_compiles_once_and_both_cuts_agree(examples, caplog):
             compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
         assert compiles == [], f"{program}: retraced {compiles}"
         # The authors' layout: each policy keeps its own pool.
-        for policy in (state.train.forward, state.train.perturb):
+        for policy in (state.train.forward, state.train.second):
             assert np.all(np.asarray(policy.replay.num_segments) == 3)
         assert all(np.all(np.isfinite(v)) for v in metrics.values())
         # Algorithm 1 trains the classifier n_VICE (here 1) times after every turn: 2 a cycle.
@@ -188,14 +188,94 @@ def test_bad_iteration_settings_are_named():
         small_config("r3l", handover_finger_reset=-1)
 
 
+def weights(policies) -> dict:
+    return {policy.name: (policy.extrinsic_weight, policy.rnd_weight) for policy in policies}
+
+
 def test_reward_weights_scale_only_the_terms_a_method_gives_each_policy():
-    weights = it.reward_weights(small_config("r3l", extrinsic_weights=(2.0, 5.0), rnd_weights=(0.5, 3.0)))
-    assert weights == {"forward": ts.RewardWeights(2.0, 0.5), "perturb": ts.RewardWeights(0.0, 3.0)}
-    assert it.reward_weights(small_config("vice", rnd_weights=(4.0, 4.0))) == {"forward": ts.RewardWeights(1.0, 0.0)}
+    r3l = small_config("r3l", extrinsic_weights=(2.0, 5.0), rnd_weights=(0.5, 3.0))
+    assert weights(r3l.policies) == {"forward": (2.0, 0.5), "second": (0.0, 3.0)}
+    assert weights(small_config("vice", rnd_weights=(4.0, 4.0)).policies) == {"forward": (1.0, 0.0)}
     with pytest.raises(ValueError, match="leave the second policy of r3l no reward"):
         small_config("r3l", rnd_weights=(1.0, 0.0))
     with pytest.raises(ValueError, match="rnd_weights must be two finite numbers"):
         small_config("r3l", rnd_weights=(1.0, float("inf")))
+
+
+def test_each_policy_spec_joins_its_methods_row_and_the_runs_weights():
+    task, perturbation = small_config("r3l", rnd_weights=(0.0, 1.0)).policies
+    # The weight turns a term off; the RND pair the row gives the task policy is still its own.
+    assert task.owns_classifier and task.owns_rnd and task.rnd_weight == 0.0
+    assert (perturbation.name, perturbation.extrinsic, perturbation.owns_classifier) == ("second", "none", False)
+    task, reset = small_config("reset_controller_vae").policies
+    assert (reset.name, reset.goal, reset.owns_classifier, reset.owns_rnd) == ("second", "reset", True, False)
+    # The second policy's metrics keep the names runs have always logged them under.
+    assert [policy.metrics_prefix for policy in (task, reset)] == ["forward", "perturb"]
+
+
+class Recorder:
+    """Pieces that only say what ran: the cycle's control flow, with no program behind it."""
+
+    def __init__(self):
+        self.ran = []
+
+    def record(self, what: str, metrics: dict):
+        self.ran.append(what)
+        return metrics
+
+    def pieces(self) -> it.Pieces:
+        def mean(metrics):
+            return {name: np.mean([m[name] for m in metrics]) for name in metrics[0]}
+
+        def repeat(step, run, times):
+            metrics = []
+            for _ in range(times):
+                run, step_metrics = step(run)
+                metrics.append(step_metrics)
+            return run, mean(metrics)
+
+        return it.Pieces(
+            begin_turn=lambda run, name: self.record(f"begin {name}", run),
+            env_step=lambda run, name: (run, self.record(f"step {name}", {"steps": 1.0})),
+            end_turn=lambda run, name: self.record(f"end {name}", run),
+            classifier_training_step=lambda run, goals: (run, self.record("classifiers", {"vice/loss": 2.0})),
+            repeat=repeat,
+            mean=mean,
+        )
+
+
+@pytest.mark.parametrize("cadence", ["turn", "cycle"])
+def test_a_cycle_runs_each_policys_turn_and_trains_the_classifiers_at_their_cadence(cadence):
+    recorder = Recorder()
+    config = dataclasses.replace(small_config("r3l", vice_cadence=cadence), vice_steps=2)
+    _, metrics = it.run_cycle(config, recorder.pieces(), None, None)
+    after_the_turn = ["classifiers"] * 2 if cadence == "turn" else []
+    forward = ["begin forward", *["step forward"] * H, "end forward", *after_the_turn]
+    assert recorder.ran == [*forward, "begin second", *["step second"] * H, "end second", "classifiers", "classifiers"]
+    assert metrics == {"forward/steps": 1.0, "perturb/steps": 1.0, "vice/loss": 2.0}
+    no_classifier = Recorder()
+    it.run_cycle(small_config("sac_true"), no_classifier.pieces(), None, None)
+    assert no_classifier.ran == ["begin forward", *["step forward"] * H, "end forward"]
+
+
+def test_an_env_step_writes_its_turn_and_updates_only_once_a_turn_is_stored():
+    config = small_config("sac_state_vice_reset_free", updates_per_step=2)
+    parts = it.build_parts(config, seeds_per_device=1)
+    step = jax.jit(functools.partial(it.env_step, parts, name="forward"))
+    start = it.init_run(parts, jax.random.key(0), None)
+    run, metrics = step(start)
+    assert int(run.turn_step) == 1 and counters.to_int(run.train.env_steps) == config.num_envs
+    seen = it.observe(config, parts.networks, start.env, None)
+    np.testing.assert_array_equal(run.segment.observations["state"][0], seen["state"])
+    assert np.any(run.segment.transitions["action"][0] != 0) and not np.any(run.segment.transitions["action"][1:])
+    # An empty replay: no update ran, and its losses are no value.
+    assert counters.to_int(run.train.grad_steps) == 0 and np.isnan(metrics["sac/critic_loss"])
+    for _ in range(H - 1):
+        run, _ = step(run)
+    run = it.end_turn(parts, run, "forward")
+    assert int(run.train.forward.replay.num_segments) == 1 and int(run.turn_step) == 0
+    run, metrics = step(run)
+    assert counters.to_int(run.train.grad_steps) == 2 and np.isfinite(metrics["sac/critic_loss"])
 
 
 def test_train_throughput_names_each_variant_by_what_it_sets():

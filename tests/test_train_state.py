@@ -9,14 +9,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from r3l_jax import checkpoint, counters, rnd, sac, vae, vice
+from r3l_jax import checkpoint, counters, methods, rnd, sac, vae, vice
 from r3l_jax import train_state as ts
 from r3l_jax.config import Config, latent_obs_spec, pixel_obs_spec, tiny
 from r3l_jax.networks import example_observation
+from r3l_jax.policies import PolicySpec, policy_specs
 from r3l_jax.replay import make_replay
 from r3l_jax.running_stats import RunningMean, RunningScale
 
 CONFIG = tiny(Config(obs=pixel_obs_spec(16)))
+
+
+def task_policy(extrinsic: float, rnd: float) -> PolicySpec:
+    """R3L's task policy (its own classifier and RND pair) with the weights c_ext and c_RND."""
+    return policy_specs(methods.get("r3l"), (extrinsic, 1.0), (rnd, 1.0))[0]
 
 
 @pytest.fixture(scope="module")
@@ -31,16 +37,15 @@ def test_r3l_default_and_methods_as_data(built):
     networks, replay, make = built
     state = make(jax.random.key(0))
     assert state.forward.vice is not None and state.forward.rnd is not None
-    assert state.perturb.vice is None and state.perturb.rnd is not None and state.vae is None
+    assert state.second.vice is None and state.second.rnd is not None and state.vae is None
     vice_only = ts.make_train_state(
         networks,
         CONFIG,
         replay,
         jax.random.key(0),
-        forward=ts.PolicyLearners(vice=True, rnd=False),
-        perturb=None,
+        policies=policy_specs(methods.get("vice"), (1.0, 1.0), (1.0, 1.0)),
     )
-    assert vice_only.perturb is None and vice_only.forward.rnd is None
+    assert vice_only.second is None and vice_only.forward.rnd is None
     with pytest.raises(ValueError, match="without it"):
         ts.make_train_state(ts.make_networks(CONFIG, with_rnd=False), CONFIG, replay, jax.random.key(0))
 
@@ -92,7 +97,7 @@ def test_policy_update_composes_vice_rnd_and_sac_on_frozen_latents():
     vae_state = vae.init(networks.vae, jax.random.key(1))
     state = ts.make_train_state(networks, config, replay, jax.random.key(0), vae_state=vae_state)
     forward = with_one_turn(state.forward, replay, lambda pixels: vae.encode(networks.vae, vae_state.params, pixels))
-    update = jax.jit(ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=1.0)))
+    update = jax.jit(ts.make_policy_update(networks, config, replay, task_policy(1.0, 1.0)))
     new_forward, metrics = update(forward, jax.random.key(3))
     for name in ("reward/extrinsic", "reward/rnd", "rnd/loss", "sac/critic_loss", "replay/nonfinite"):
         assert name in metrics and bool(jnp.isfinite(metrics[name]))
@@ -122,9 +127,9 @@ def test_reward_composition_matches_a_hand_computation(built):
     forward = with_one_turn(state.forward, replay).replace(
         extrinsic_reward_scale=RunningScale(jnp.float32(2.0)), rnd_reward_scale=RunningScale(jnp.float32(4.0))
     )
-    weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
+    spec = task_policy(0.5, 3.0)
     key = jax.random.key(3)
-    _, metrics = jax.jit(ts.make_policy_update(networks, CONFIG, replay, weights))(forward, key)
+    _, metrics = jax.jit(ts.make_policy_update(networks, CONFIG, replay, spec))(forward, key)
 
     batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size)
     logits = vice.make_reward(networks.vice, CONFIG)(forward.vice.params, batch["obs"])
@@ -143,9 +148,9 @@ def test_n_step_return_sums_the_turns_rewards_scored_as_step_t(built):
     forward = with_one_turn(state.forward, replay).replace(
         extrinsic_reward_scale=RunningScale(jnp.float32(2.0)), rnd_reward_scale=RunningScale(jnp.float32(4.0))
     )
-    weights = ts.RewardWeights(extrinsic=0.5, rnd=3.0)
+    spec = task_policy(0.5, 3.0)
     key = jax.random.key(3)
-    _, metrics = jax.jit(ts.make_policy_update(networks, config, replay, weights))(forward, key)
+    _, metrics = jax.jit(ts.make_policy_update(networks, config, replay, spec))(forward, key)
 
     batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size, n_step=3)
     logit = functools.partial(vice.make_reward(networks.vice, CONFIG), forward.vice.params)
@@ -170,7 +175,7 @@ def test_extrinsic_centering_subtracts_the_running_mean_from_before_the_batch(bu
         extrinsic_reward_scale=RunningScale(jnp.float32(2.0)), extrinsic_reward_mean=RunningMean(jnp.float32(3.0))
     )
     key = jax.random.key(3)
-    update = ts.make_policy_update(networks, config, replay, ts.RewardWeights(extrinsic=1.0, rnd=0.0))
+    update = ts.make_policy_update(networks, config, replay, task_policy(1.0, 0.0))
     new_forward, metrics = jax.jit(update)(forward, key)
 
     batch = replay.sample(forward.replay, jax.random.split(key)[0], CONFIG.sac.batch_size)
