@@ -154,7 +154,7 @@ def test_a_checkpoint_whose_second_policy_is_named_perturb_restores_into_second(
     five = counters.add(counters.zero(), 5)
     old = TrainStateBeforeTheRename(policy(1), policy(2), None, five, counters.zero(), jax.random.key(4))
     ckpt.save(tmp_path, 3, old, CONFIG)
-    stored = json.loads((tmp_path / "checkpoints" / "3" / "manifest.json").read_text())["leaves"]
+    stored = json.loads((tmp_path / "checkpoints" / "3" / "manifest" / "manifest.json").read_text())["leaves"]
     assert [leaf["path"] for leaf in stored if "perturb" in leaf["path"]] == [
         ".forward['perturb']",
         ".perturb['perturb']",
