@@ -62,7 +62,7 @@ def _start(config: it.IterationConfig, seeds: int, program: str, mesh: Mesh | No
     goals = it.GoalExamples(
         {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}, {"pixels": jnp.zeros((16, image, image, 3), jnp.uint8)}
     )
-    return iteration, state, place.everywhere(goals)
+    return iteration, state, place.everywhere(iteration.classifier_goals(goals, place.first_seed(state.train.vae)))
 
 
 class _Timed:
@@ -168,11 +168,9 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
     if forward.vice is not None:
 
         def classifier_step(train: ts.TrainState, key: jax.Array):
-            encode = it.goal_encoder(config, networks, train.vae)
-            batch_size = learner.vice.batch_size
             policy = train.forward
             return it.classifier_step(
-                updates.vice, policy.vice, goals.forward, replay, policy.replay, batch_size, key, encode
+                updates.vice, policy.vice, goals.forward, replay, policy.replay, learner.vice.batch_size, key
             )[0]
 
         parts["VICE training"] = _classifier_steps_per_env_step(config) * timed(

@@ -284,9 +284,10 @@ class Learner:
         link: transport.LearnerLink,
         settings: LearnerSettings = LearnerSettings(),
     ):
-        self.parts, self.run_dir, self.goals, self.link, self.settings = parts, run_dir, goals, link, settings
+        self.parts, self.run_dir, self.link, self.settings = parts, run_dir, link, settings
         self.programs = make_programs(parts)
         self.state = initial_state(parts, run_dir)
+        self.goals = it.classifier_goals(parts.config.iteration, parts.networks, goals, self.state.train.vae)
         self.held = self.saved = int(self.state.held)
         self.incarnation = uuid.uuid4().hex
         self.resends, self.duplicates, self.gaps, self.waiting = 0, 0, 0, False

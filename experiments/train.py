@@ -241,10 +241,9 @@ def write_config(run_dir: Path, wanted: dict, history: list[dict]) -> None:
         replace_file(run_dir / CONFIG_FILE, json.dumps(wanted | ({PROVENANCE: history} if history else {}), indent=2))
 
 
-def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> list[dict]:
-    """Check `run_dir` against the run `wanted` and write its config.json, with the provenance
-    records stored there (none for a new run), which it returns: the record of this process is
-    added once the run has been restored, so a resume refused later leaves the file as it was."""
+def checked_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -> list[dict]:
+    """Check `run_dir` against the run `wanted`, writing nothing; the provenance records stored there
+    (none for a new run)."""
     stored_path = run_dir / CONFIG_FILE
     history = []
     if holds_files(run_dir):
@@ -271,11 +270,17 @@ def prepare_run_dir(run_dir: Path, wanted: dict, resume: bool, per_cycle: int) -
         damage = None if done is None else log_problem(run_dir, range(0, done + 1, per_cycle))
         if damage:
             raise RunError(f"{damage} (checkpoint {done} needs a record of every cycle up to it); nothing was changed")
+    return history
+
+
+def prepare_run_dir(run_dir: Path, wanted: dict, history: list[dict]) -> None:
+    """Make `run_dir` and write its config.json with the provenance records it held: the record of
+    this process is added once the run has been restored, so a resume refused later leaves the file
+    as it was."""
     sharding.barrier("run directory checked")  # so every process has looked before process 0 writes
     if sharding.is_writer():
         run_dir.mkdir(parents=True, exist_ok=True)
     write_config(run_dir, wanted, history)  # a resumed run's schedule replaces the old one
-    return history
 
 
 def cache_problem(path: Path, task: str, image_size: int, count: int) -> str | None:
@@ -426,6 +431,15 @@ def store_vae(entry: Path, config: RunConfig, state: vae.VAEState) -> None:
             os.replace(partial, entry)
         finally:
             partial.unlink(missing_ok=True)
+
+
+def share_vae(cache: Path, config: RunConfig, state: vae.VAEState) -> None:
+    """Store a resumed run's VAE (one seed's: every seed shares it) in `cache` if it holds none of
+    its identity yet, so the methods that share it need not train it."""
+    entry = vae_cache_entry(cache, config)
+    if sharding.is_writer() and not entry.exists():
+        store_vae(entry, config, state)
+        logger.info("VAE of the run stored in %s", entry)
 
 
 def pretrained_vae(
@@ -591,24 +605,28 @@ def train_in_held_dir(
 ) -> dict:
     """`train`, in a run directory this process holds, with the user's goal photos read."""
     wanted = run_dict(config, seeds)
-    iteration = it.make_iteration(config.iteration, seeds)
+    per_cycle = it.env_steps_per_cycle(config.iteration)
+    history = checked_run_dir(run_dir, wanted, resume, per_cycle)  # a run it cannot go on is refused before the build
+    iteration = it.make_iteration(config.iteration, seeds)  # settings it cannot build are refused before a write
     place = iteration.placement
-    per_cycle = iteration.env_steps_per_cycle
-    history = prepare_run_dir(run_dir, wanted, resume, per_cycle)
+    prepare_run_dir(run_dir, wanted, history)
     restored = checkpoint.latest_step(run_dir) if resume else None
     show = progress and sharding.is_writer()  # process 0 alone draws
-    goals = place.everywhere(goal_examples(run_dir, config, photos, restored is not None, show))
+    examples = goal_examples(run_dir, config, photos, restored is not None, show)
     starts = len(iteration.env.eval_starts)
     evaluate = timed_first_call(
         it.make_evaluate(iteration, seeds), f"compiling the evaluation ({seeds} seeds x {starts} starts)", show
     )
     run_cycle = timed_first_call(iteration.cycle, f"compiling the training cycle ({seeds} seeds)", show)
+    uses_vae = config.iteration.method_spec.encoder == "vae"
     if restored is not None:
         states, start = restored_states(run_dir, iteration, config, seeds, restored)
+        if uses_vae and vae_cache is not None:
+            share_vae(vae_cache, config, place.first_seed(states.train.vae))
     else:
-        uses_vae = config.iteration.method_spec.encoder == "vae"
         vae_state = pretrained_vae(run_dir, config, iteration, show, vae_cache) if uses_vae else None
         states, start = iteration.init(place.seed_keys(config.seed), place.per_seed(vae_state)), 0
+    goals = place.everywhere(iteration.classifier_goals(examples, place.first_seed(states.train.vae)))
     history = [*history, run_provenance(start)]
     write_config(run_dir, wanted, history)
 
@@ -684,7 +702,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--vae-cache",
         type=Path,
         metavar="DIR",
-        help="a folder of pretrained VAEs: a run reads the one its settings train from it, or stores it there",
+        help="a folder of pretrained VAEs: a run reads the one its settings train from it, or stores its own there",
     )
     parser.add_argument(
         "--set",

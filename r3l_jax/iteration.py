@@ -201,7 +201,8 @@ class RunState:
 
 @struct.dataclass
 class GoalExamples:
-    """Success examples for each classifier, as observation dicts [N, ...] (shared by all seeds)."""
+    """Success examples for each classifier, as observation dicts [N, ...] (shared by all seeds); the
+    cycle takes them as `classifier_goals` gives them."""
 
     forward: dict | None
     second: dict | None
@@ -469,20 +470,29 @@ def classifiers_step(
         if not spec.owns_classifier:
             continue
         examples = goals.forward if spec.goal == "task" else goals.second
-        encode = goal_encoder(config, networks, train.vae)
+        if config.rewards_read_latent and "latent" not in examples:
+            raise ValueError("the classifiers read latents here: give them the goals `classifier_goals` makes")
         policy = getattr(train, spec.name)
         classifier, step_metrics = classifier_step(
-            vice_update, policy.vice, examples, replay, replay_of(train, spec.name), batch, step_key, encode
+            vice_update, policy.vice, examples, replay, replay_of(train, spec.name), batch, step_key
         )
         train = train.replace(**{spec.name: policy.replace(vice=classifier)})
         metrics.update(_prefixed(spec.metrics_prefix, step_metrics))
     return train.replace(key=key), metrics
 
 
-def goal_encoder(config: IterationConfig, networks: ts.Networks, vae_state) -> Callable | None:
-    """What maps goal pixels to what the classifier reads: the frozen VAE's encoder with rewards on
-    latents, else None (it reads the pixels)."""
-    return functools.partial(vae.encode, networks.vae, vae_state.params) if config.rewards_read_latent else None
+def classifier_goals(config: IterationConfig, networks: ts.Networks, goals: GoalExamples, vae_state) -> GoalExamples:
+    """The goal examples as the classifiers read them. With rewards on latents, each image's latent
+    under the frozen VAE (`vae_state` of one seed: every seed shares it), encoded once for the run
+    rather than again at every classifier step; else the observations as they are."""
+    if not config.rewards_read_latent:
+        return goals
+    encode = jax.jit(functools.partial(vae.encode, networks.vae))
+
+    def latents(examples: dict | None) -> dict | None:
+        return None if examples is None else {"latent": encode(vae_state.params, examples["pixels"])}
+
+    return GoalExamples(latents(goals.forward), latents(goals.second))
 
 
 def classifier_step(
@@ -493,16 +503,12 @@ def classifier_step(
     buffer: ReplayState,
     batch_size: int,
     key: jax.Array,
-    encode: Callable | None = None,
 ) -> tuple[vice.VICEState, dict]:
-    """One classifier step: `batch_size` goal examples drawn from `examples` against as many
-    observations of `buffer`. `encode` maps the examples' pixels to the latent the classifier reads
-    (the frozen VAE's, with rewards on latents); None, it reads them as they are."""
+    """One classifier step: `batch_size` goal examples drawn from `examples` (as `classifier_goals`
+    gives them) against as many observations of `buffer`."""
     key_goal, key_negative, key_update = jax.random.split(key, 3)
     pick = jax.random.randint(key_goal, (batch_size,), 0, jax.tree.leaves(examples)[0].shape[0])
     positives = jax.tree.map(lambda x: x[pick], examples)
-    if encode is not None:
-        positives = {"latent": encode(positives["pixels"])}
     negatives = replay.sample(buffer, key_negative, batch_size)["obs"]
     return vice_update(classifier, positives, negatives, key_update)
 
@@ -638,7 +644,16 @@ class Iteration:
 
     @property
     def env_steps_per_cycle(self) -> int:
-        return self.config.turn_length * self.config.num_envs * len(self.config.policies)
+        return env_steps_per_cycle(self.config)
+
+    def classifier_goals(self, goals: GoalExamples, vae_state) -> GoalExamples:
+        """`goals` as this build's classifiers read them (module `classifier_goals`)."""
+        return classifier_goals(self.config, self.networks, goals, vae_state)
+
+
+def env_steps_per_cycle(config: IterationConfig) -> int:
+    """Env steps per seed of one cycle: every policy's turn, in each of the seed's envs."""
+    return config.turn_length * config.num_envs * len(config.policies)
 
 
 # Built programs are pure, so one process asking twice for the same one (a run resumed or extended

@@ -48,7 +48,8 @@ def start(config: it.IterationConfig, examples):
         vae_state = jax.tree.map(lambda x: jnp.stack([x] * SEEDS), one)
     vice_examples = it.goal_observations(method, examples)
     goals = it.GoalExamples(vice_examples, vice_examples if method.second and method.second.goal == "reset" else None)
-    return iteration, iteration.init(jax.random.split(jax.random.key(0), SEEDS), vae_state), goals
+    state = iteration.init(jax.random.split(jax.random.key(0), SEEDS), vae_state)
+    return iteration, state, iteration.classifier_goals(goals, None if vae_state is None else one)
 
 
 def copy(tree):
@@ -330,6 +331,14 @@ def test_rewards_on_latents_and_a_classifier_trained_once_a_cycle(examples):
     for params in (state.train.forward.rnd.predictor_params, state.train.forward.vice.params):
         assert not any("Conv" in jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_leaves_with_path(params))
     assert iteration.learner.vice_obs.vector_dims == (("latent", iteration.learner.vae.latent_dim),)
+    # The goal images are encoded once, by the frozen VAE the seeds share, into what the classifier reads.
+    one_vae = jax.tree.map(lambda x: x[0], state.train.vae)
+    pixels = it.goal_observations(config.method_spec, examples)["pixels"]
+    encode = jax.jit(functools.partial(vae.encode, iteration.networks.vae))
+    np.testing.assert_array_equal(goals.forward["latent"], encode(one_vae.params, pixels))
+    assert set(goals.forward) == {"latent"}
+    with pytest.raises(ValueError, match="give them the goals `classifier_goals` makes"):
+        iteration.cycle(state, it.GoalExamples({"pixels": pixels}, None))
     # A method with no VAE has no latent to read: its classifier keeps the pixels.
     assert not small_config("vice", reward_obs="latent").rewards_read_latent
 

@@ -357,3 +357,17 @@ def test_a_cache_entry_that_holds_no_vae_of_the_run_is_named_and_left_untouched(
         with pytest.raises(train.RunError, match="does not hold this run's pretrained VAE") as error:
             train.pretrained_vae(tmp_path / "run", config, iteration, False, tmp_path)
         assert str(entry) in str(error.value) and entry.read_bytes() == damage
+
+
+def test_a_resumed_run_shares_its_vae_through_the_cache_once(tmp_path):
+    config = smoke_config("vice_vae")
+    iteration = train.it.make_iteration(config.iteration, 1)
+    state = train.vae.init(iteration.networks.vae, jax.random.key(5))
+    train.share_vae(tmp_path, config, state)
+    entry = train.vae_cache_entry(tmp_path, config)
+    stored = entry.read_bytes()
+    train.share_vae(tmp_path, config, train.vae.init(iteration.networks.vae, jax.random.key(6)))
+    assert entry.read_bytes() == stored  # the first one stays
+    read = train.cached_vae(entry, jax.eval_shape(lambda: state))
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(read), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
