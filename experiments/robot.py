@@ -12,6 +12,12 @@ after `--env-steps` transitions; the actor, then or on Ctrl-C, SIGTERM or the st
 `<out>/STOP`, parks the hand. A learner started again on the same `--out` resumes from its
 checkpoint. Without `--goal-images` the twin's classifier learns from simulated goal examples.
 
+On a twin, the learner evaluates the task policy in the task's simulator every `--eval-every`
+transitions, as `experiments.train` evaluates a simulated run, into `<out>/metrics.jsonl` and
+`metrics.csv` (`eval/measure`, `eval/success`, step = transitions held), and
+`experiments.compare_runs` puts that curve beside a simulated run's. A D'Claw has no simulator of
+its scene, so no evaluation.
+
 The actor's control loop runs at real-time priority (`--realtime-priority`, SCHED_FIFO 10 by
 default; without the privilege it warns and runs at ordinary priority) and records the period it
 keeps in `<out>/actor_period.json` (`envs.robot.timing`: median, p99 and max deviation from 100 ms,
@@ -51,7 +57,7 @@ from envs.robot import (
 from envs.robot.protocol import PERIOD
 from envs.robot.timing import period_summary, take_realtime_priority
 from experiments import train as sim_train
-from experiments.profiles import PROFILES, RunConfig, make_run_config
+from experiments.profiles import EVALUATIONS_PER_RUN, PROFILES, RunConfig, evaluation_interval, make_run_config
 from experiments.robot_actor import Actor, ActorSettings, write_period_report
 from experiments.robot_learner import (
     Learner,
@@ -97,6 +103,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--env-steps", type=int, help="transitions the learner takes (default: the profile's)")
     parser.add_argument("--updates-per-transition", type=int, default=1, help="K: gradient steps per transition")
     parser.add_argument("--checkpoint-every", type=int, default=500, help="transitions between checkpoints")
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        metavar="N",
+        help="on a twin, transitions between evaluations of the task policy in the task's simulator, "
+        f"rounded down to whole cycles as experiments.train does (default: {EVALUATIONS_PER_RUN} evaluations "
+        "per run, as there); refused with --dclaw",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--latency-ms", type=float, default=0.0, help="the twin's action latency")
     parser.add_argument("--observation-latency-ms", type=float, default=0.0, help="the twin's observation latency")
@@ -133,12 +147,32 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def check_evaluation(args: argparse.Namespace) -> None:
+    """LearnerError for an `--eval-every` that cannot be kept, before anything is built."""
+    if args.eval_every is None:
+        return
+    if args.dclaw is not None:
+        raise LearnerError("--eval-every evaluates in the task's simulator, which has no copy of a D'Claw's scene")
+    if args.eval_every < 1:
+        raise LearnerError(f"--eval-every must be >= 1, got {args.eval_every}")
+
+
 def run_config(args: argparse.Namespace) -> RunConfig:
     task = args.twin or args.task
     config = make_run_config(
         sim_train.resolve_profile(args.profile), task, args.method, updates_per_step=args.updates_per_transition
     )
-    return dataclasses.replace(config, seed=args.seed, env_steps=args.env_steps or config.env_steps)
+    # The evaluation interval as `experiments.train` sets it, so both runs evaluate at the same steps.
+    eval_every = args.eval_every or (evaluation_interval(args.env_steps) if args.env_steps else config.eval_every)
+    return dataclasses.replace(
+        config, seed=args.seed, env_steps=args.env_steps or config.env_steps, eval_every=eval_every
+    )
+
+
+def twin_eval_every(args: argparse.Namespace, config: RunConfig) -> int | None:
+    """The learner's transitions between evaluations in the simulator: a simulated run's, on a twin;
+    None with a D'Claw."""
+    return None if args.dclaw is not None else sim_train.evaluation_every(config)
 
 
 def twin_config(args: argparse.Namespace) -> TwinConfig:
@@ -214,7 +248,8 @@ def learner_main(args: argparse.Namespace, parts: Parts) -> None:
         goals = sim_train.goal_examples(args.out, config, photos, resumed, progress=False)
         link = transport.LearnerLink(*endpoints(args))
         try:
-            learner = Learner(parts, args.out, goals, link, LearnerSettings(checkpoint_every=args.checkpoint_every))
+            settings = LearnerSettings(checkpoint_every=args.checkpoint_every, eval_every=twin_eval_every(args, config))
+            learner = Learner(parts, args.out, goals, link, settings)
             run_learner(learner, config.env_steps, lambda: bool(stopped))
         finally:
             link.close()
@@ -280,6 +315,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     try:
+        check_evaluation(args)
         if args.capture_goals is not None:
             capture_goals(args)
             return 0

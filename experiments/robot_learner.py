@@ -17,6 +17,12 @@ with `r3l_jax.checkpoint` every `checkpoint_every` transitions and on SIGTERM/SI
 learner started on the same run directory resumes from it; the transitions it had held past that
 checkpoint come again from the actor's outbox, so none is lost or counted twice.
 
+On a twin, the task policy is also evaluated in the task's simulator every `eval_every` accepted
+transitions, at 0 and at the end (`make_task_evaluation`: a simulated run's own evaluation), into
+the run directory's `metrics.jsonl` / `metrics.csv` as `experiments.train` logs its evaluations,
+with step = transitions held, so the two curves compare directly. A resumed learner's log is cut
+back to its checkpoint, so a learner killed and started again logs each evaluation once.
+
 Differences from the simulated iteration: the robot has no resets and no true reward, so only
 reset-free methods with a learned reward run (`check_method`); the replay also keeps each
 transition's sequence number (`seq`, which no update reads), so a replay can be checked against
@@ -31,6 +37,7 @@ import functools
 import logging
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -68,10 +75,15 @@ class LearnerSettings:
     checkpoint_every: int = 500  # accepted transitions between checkpoints (50 s at 10 Hz)
     publish_every: float = 0.5  # wall seconds between parameter messages
     keep_checkpoints: int = 2
+    # Accepted transitions between evaluations of the task policy in the task's simulator (and one
+    # at 0 and at the end); None for none, as on a real robot, which has no simulator of its scene.
+    eval_every: int | None = None
 
     def __post_init__(self):
         if self.checkpoint_every < 1 or not self.publish_every > 0:
             raise LearnerError("checkpoint_every must be >= 1 and publish_every positive")
+        if self.eval_every is not None and self.eval_every < 1:
+            raise LearnerError("eval_every must be >= 1, or None for no evaluation")
 
 
 def check_method(config: it.IterationConfig) -> None:
@@ -248,6 +260,41 @@ def make_programs(parts: Parts) -> Programs:
     )
 
 
+def one_seed_run(train: ts.TrainState) -> it.RunState:
+    """The learner's train state as the evaluation of a one-seed simulated run reads it
+    (`RunState.train`, with a seeds axis of one): its policies without the replays, which no
+    evaluation reads; no env or turn, which the learner has none of."""
+    bare = train.replace(
+        forward=train.forward.replace(replay=None),
+        second=None if train.second is None else train.second.replace(replay=None),
+    )
+    return it.RunState(jax.tree.map(lambda x: x[None], bare), env=None, segment=None, turn_step=None)
+
+
+def make_task_evaluation(config: RunConfig) -> Callable[[ts.TrainState, int], dict]:
+    """`evaluation(train, transitions) -> {"eval/measure", "eval/success"}`, each [1, starts]: the
+    evaluation of a one-seed simulated run of `config` (`iteration.make_evaluate`: the task policy's
+    deterministic rollouts from the task's evaluation starts), of the learner's task policy. Its key
+    is the run's evaluation stream (`experiments.train.evaluation_key`) folded with `transitions`, as
+    a simulated run folds its env steps, so an evaluation at a count gives the same numbers whenever
+    it runs; the train state's own key is never read."""
+    iteration = it.make_iteration(config.iteration, 1)
+    evaluate = it.make_evaluate(iteration, 1)
+    stream = sim_train.evaluation_key(config)
+    program = jax.jit(lambda train, key: evaluate(one_seed_run(train), key))
+
+    def evaluation(train: ts.TrainState, transitions: int) -> dict:
+        return jax.device_get(program(train, jax.random.fold_in(stream, transitions)))
+
+    return evaluation
+
+
+def evaluation_due(transitions: int, eval_every: int, env_steps: int) -> bool:
+    """Whether the task policy is evaluated once `transitions` are held: every `eval_every` and at
+    the run's end, as a simulated run is."""
+    return transitions % eval_every == 0 or transitions == env_steps
+
+
 def run_config_dict(config: RunConfig) -> dict:
     return {"robot_learner": 1, **checkpoint.config_to_dict(config)}
 
@@ -293,6 +340,14 @@ class Learner:
         self.resends, self.duplicates, self.gaps, self.waiting = 0, 0, 0, False
         self.last_publish = -np.inf
         self.metrics: dict = {}
+        self.evaluation, self.log = None, None
+        if settings.eval_every is not None:
+            self.evaluation = make_task_evaluation(parts.config)
+            # Cut back to the checkpoint resumed from (emptied for a fresh start), as a resumed
+            # simulated run's is: the evaluations after it come again.
+            self.log = sim_train.metrics_writer(run_dir, resume=True, restored=checkpoint.latest_step(run_dir))
+            if self.held == -1:
+                self.evaluate(0)
 
     @property
     def status(self) -> transport.LearnerStatus:
@@ -317,6 +372,14 @@ class Learner:
         grad_steps = counters.to_int(self.state.train.grad_steps)
         logger.info("learner: checkpoint at %d transitions, %d gradient steps; %s", self.held + 1, grad_steps, shown)
 
+    def evaluate(self, transitions: int) -> None:
+        """The task policy's evaluation in the simulator, logged at step `transitions`."""
+        self.log.write(transitions, sim_train.seed_means(self.evaluation(self.state.train, transitions)))
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+
     def take(self, message: dict) -> None:
         """One transition in sequence: into the turn, K updates, and at the turn's end the replay
         and the classifiers."""
@@ -335,7 +398,11 @@ class Learner:
                 for _ in range(c.vice_steps):
                     self.state, vice_metrics = p.classifiers(self.state, self.goals)
                     self.metrics.update(vice_metrics)
-        if (self.held + 1) % self.settings.checkpoint_every == 0:
+        transitions, eval_every = self.held + 1, self.settings.eval_every
+        # Logged before a checkpoint at the same count: a resume from it finds its evaluation there.
+        if eval_every is not None and evaluation_due(transitions, eval_every, self.parts.config.env_steps):
+            self.evaluate(transitions)
+        if transitions % self.settings.checkpoint_every == 0:
             self.save()
 
     def step(self, until: int, timeout_ms: int = 50, limit: int = 64) -> None:
@@ -367,6 +434,7 @@ def run_learner(learner: Learner, env_steps: int, stop) -> None:
             learner.step(until=env_steps)
     finally:
         learner.save()
+        learner.close()
         logger.info(
             "learner: holds transitions 0..%d (%d duplicates and %d out of order dropped, %d re-sends asked)",
             learner.held,

@@ -534,6 +534,13 @@ def seed_means(metrics: dict) -> dict:
     return record
 
 
+def evaluation_every(config: RunConfig) -> int:
+    """Env steps per seed between evaluations: `eval_every` rounded down to whole cycles (one at
+    least), since a run is evaluated only where a cycle ends."""
+    per_cycle = it.env_steps_per_cycle(config.iteration)
+    return max(per_cycle, config.eval_every // per_cycle * per_cycle)
+
+
 def evaluation_key(config: RunConfig) -> jax.Array:
     """The key every evaluation of the run folds its env step into: a stream of its own."""
     return jax.random.key(config.seed + 4_000_037)
@@ -630,7 +637,7 @@ def train_in_held_dir(
     history = [*history, run_provenance(start)]
     write_config(run_dir, wanted, history)
 
-    eval_every = max(per_cycle, config.eval_every // per_cycle * per_cycle)
+    eval_every = evaluation_every(config)
     eval_key = evaluation_key(config)
     cycles_done = start // per_cycle
     total_cycles = -(-config.env_steps // per_cycle)

@@ -1,6 +1,7 @@
 """The actor/learner split on the twin: the outbox and sequence rules, a learner killed and
 restarted under a running actor (which records its control period) and then that actor replaced,
-and the CLI's refusals of bad input."""
+the learner's evaluation in the simulator beside a simulated run's, and the CLI's refusals of bad
+input."""
 
 import json
 import os
@@ -11,16 +12,33 @@ import time
 from pathlib import Path
 
 import cv2
+import jax
 import numpy as np
 import pytest
 from PIL import Image
 
+import envs
+from envs import dclaw
 from envs import goals as goal_data
 from envs.robot import SafeRobot, joint_limits, make_twin
-from experiments import robot
+from experiments import compare_runs, robot
+from experiments import train as sim_train
+from experiments.profiles import make_run_config
 from experiments.robot_actor import Actor, ActorSettings
-from experiments.robot_learner import accept, initial_state, make_parts
-from r3l_jax import counters, transport
+from experiments.robot_learner import (
+    Learner,
+    LearnerError,
+    LearnerSettings,
+    accept,
+    check_method,
+    init_state,
+    initial_state,
+    make_parts,
+    one_seed_run,
+)
+from r3l_jax import counters, methods, transport, vae
+from r3l_jax import iteration as it
+from r3l_jax.run_log import MetricsWriter, read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -81,6 +99,24 @@ def _goal_folder(path: Path) -> Path:
     return path
 
 
+def _noise_vae_images(run: Path, parts) -> None:
+    """The VAE's images in `run`, as noise: what is tested is the learner around the VAE, and making
+    real ones takes a minute."""
+    run.mkdir()
+    count, size, rng = parts.config.vae_images, parts.config.iteration.image_size, np.random.default_rng(0)
+    goal_data.save_examples(
+        run / "vae_images.npz",
+        {
+            "pixels": rng.integers(0, 255, (count, size, size, 3), np.uint8),
+            "claw_qpos": np.zeros((count, 9), np.float32),
+            "last_action": np.zeros((count, 9), np.float32),
+            "state_obs": np.zeros(
+                (count, envs.load(parts.config.iteration.task, image_size=None).state_obs_size), np.float32
+            ),
+        },
+    )
+
+
 def _learner(argv: list[str]) -> subprocess.Popen:
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     return subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"], cwd=REPO, env=env)
@@ -102,23 +138,12 @@ def test_a_learner_or_an_actor_killed_and_restarted_leaves_every_transition_once
     first actor writes its control period's record as it goes."""
     run, goals = tmp_path / "run", _goal_folder(tmp_path / "goals")
     argv = ["--twin", "valve", "--profile", "smoke", "--out", str(run), "--goal-images", str(goals)]
-    argv += ["--env-steps", "60", "--checkpoint-every", "10"]
+    argv += ["--env-steps", "60", "--checkpoint-every", "25"]
     args = robot.parse_args(argv)
     parts = make_parts(robot.run_config(args))
     size = parts.config.iteration.image_size
     twin = make_twin("valve", speed=None, image_size=size)
-    # The VAE's images, as noise: what is tested is the transport, and making real ones takes a minute.
-    run.mkdir()
-    count, rng = parts.config.vae_images, np.random.default_rng(0)
-    goal_data.save_examples(
-        run / "vae_images.npz",
-        {
-            "pixels": rng.integers(0, 255, (count, size, size, 3), np.uint8),
-            "claw_qpos": np.zeros((count, 9), np.float32),
-            "last_action": np.zeros((count, 9), np.float32),
-            "state_obs": np.zeros((count, twin.env.state_obs_size), np.float32),
-        },
-    )
+    _noise_vae_images(run, parts)
     link = transport.ActorLink(*robot.endpoints(args))
     period_file = run / robot.PERIOD_FILE
     settings = ActorSettings(period_file=period_file, report_every=10)
@@ -127,7 +152,8 @@ def test_a_learner_or_an_actor_killed_and_restarted_leaves_every_transition_once
     try:
         _step_until(actor, lambda: actor.seq == 35, 300)
         _step_until(actor, lambda: actor.receive() or actor.status.held == 34, 300, step=False)
-        # Killed holding 0..34, its checkpoint at 30: 30..34 must come again from the actor.
+        # Killed holding 0..34, its checkpoint at 25: 25..34 must come again from the actor, and the
+        # evaluation logged at 30 is cut from the log and made again.
         learner.send_signal(signal.SIGKILL)
         learner.wait()
         before = actor.steps
@@ -161,6 +187,153 @@ def test_a_learner_or_an_actor_killed_and_restarted_leaves_every_transition_once
     assert written["period_ms"]["median"] > 0 and 0 < written["step_work_ms"]["median"] <= written["period_ms"]["max"]
     assert written["safety_events"] == sum(written["safety_events_by_kind"].values())
     assert actor.period_report()["steps"] == actor.steps
+    # Evaluated every cycle of 10 transitions by default (the smoke profile's interval, as a simulated
+    # run rounds it), each once: the one at 30, after checkpoint 25, was written again after the kill.
+    evaluations = read_metrics(run)
+    assert [record["step"] for record in evaluations] == list(range(0, 61, 10))
+    assert all(0 <= record["eval/success/seed_0"] <= 1 and record["eval/measure"] is not None for record in evaluations)
+
+
+def _received(count: int, size: int) -> list[dict]:
+    """`count` transitions of random observations and actions, as the learner receives them."""
+    rng = np.random.default_rng(0)
+    observations = [
+        {
+            "pixels": rng.integers(0, 255, (size, size, 3), np.uint8),
+            "claw_qpos": rng.uniform(-1, 1, dclaw.NUM_JOINTS).astype(np.float32),
+            "last_action": rng.uniform(-1, 1, dclaw.NUM_JOINTS).astype(np.float32),
+        }
+        for _ in range(count + 1)
+    ]
+    actions = rng.uniform(-1, 1, (count, dclaw.NUM_JOINTS)).astype(np.float32)
+    return [
+        transport.decode(transport.transition_message(seq, observations[seq], actions[seq], observations[seq + 1]))
+        for seq in range(count)
+    ]
+
+
+def _bits(x) -> tuple:
+    x = jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    x = np.asarray(x)
+    return x.dtype, x.shape, x.tobytes()
+
+
+def test_the_learners_evaluation_is_the_simulated_runs_and_changes_no_training_number(tmp_path):
+    """Two learners take the same 20 transitions, one evaluating in the simulator every cycle of 10:
+    their states end bitwise equal; the one evaluating logged a simulated run's metrics at 0, 10 and
+    20, and its evaluation at a count gives the logged numbers again."""
+    parts = make_parts(robot.run_config(robot.parse_args(["--twin", "valve", "--profile", "smoke", "--out", "x"])))
+    config = parts.config
+    size = config.iteration.image_size
+    photos = np.random.default_rng(1).integers(0, 255, (4, size, size, 3), np.uint8)
+    received = _received(config.env_steps, size)
+    learners = {}
+    for name, eval_every in (("evaluated", 10), ("not_evaluated", None)):
+        run = tmp_path / name
+        _noise_vae_images(run, parts)
+        goals = sim_train.goal_examples(run, config, photos, resumed=False, progress=False)
+        learner = Learner(parts, run, goals, link=None, settings=LearnerSettings(eval_every=eval_every))
+        for message in received:
+            learner.take(message)
+        learner.close()
+        learners[name] = learner
+    evaluated, plain = learners["evaluated"].state, learners["not_evaluated"].state
+    assert int(evaluated.held) == 19 and counters.to_int(evaluated.train.grad_steps) > 0
+    assert jax.tree.structure(evaluated) == jax.tree.structure(plain)
+    assert [_bits(x) for x in jax.tree.leaves(evaluated)] == [_bits(x) for x in jax.tree.leaves(plain)]
+
+    records = read_metrics(tmp_path / "evaluated")
+    assert not (tmp_path / "not_evaluated" / "metrics.jsonl").exists()
+    assert [record["step"] for record in records] == [0, 10, 20]
+    names = {"eval/measure", "eval/success", "eval/measure/seed_0", "eval/success/seed_0"}
+    assert all(set(record) == {"step"} | names for record in records)
+    again = learners["evaluated"].evaluation(evaluated.train, 20)
+    starts = len(it.make_iteration(config.iteration, 1).env.eval_starts)
+    assert again["eval/measure"].shape == again["eval/success"].shape == (1, starts)
+    assert {"step": 20} | sim_train.seed_means(again) == records[-1]
+
+
+def _shape(x) -> tuple:
+    return x.shape, x.dtype
+
+
+def _beside_a_simulated_run(config) -> tuple:
+    """The learner's train state and a one-seed simulated run's, as abstract arrays, and the
+    simulated run's evaluation of the learner's, as abstract measures, with its count of starts."""
+    parts, iteration = make_parts(config), it.make_iteration(config.iteration, 1)
+    uses_vae = config.iteration.method_spec.encoder == "vae"
+
+    def frozen_vae(key):
+        return vae.init(parts.networks.vae, key) if uses_vae else None
+
+    key = jax.random.key(0)
+    learner = jax.eval_shape(lambda k: init_state(parts, k, frozen_vae(k)).train, key)
+    simulated = jax.eval_shape(lambda k: it.init_run(iteration.parts, k, frozen_vae(k)).train, key)
+    evaluate = it.make_evaluate(iteration, 1)
+    measures = jax.eval_shape(lambda train, k: evaluate(one_seed_run(train), k), learner, key)
+    return learner, simulated, measures, len(iteration.env.eval_starts)
+
+
+def test_the_simulated_evaluation_reads_the_learners_train_state_for_every_method_a_robot_runs():
+    """For each method the learner runs, its task policy and VAE have the shapes of a simulated run's,
+    and the simulated run's evaluation takes the learner's train state."""
+    runnable = []
+    for method in methods.METHODS:
+        config = make_run_config("smoke", "valve", method)
+        try:
+            check_method(config.iteration)
+        except LearnerError:
+            continue
+        runnable.append(method)
+        learner, simulated, measures, starts = _beside_a_simulated_run(config)
+        assert jax.tree.map(_shape, learner.forward.sac) == jax.tree.map(_shape, simulated.forward.sac), method
+        assert jax.tree.map(_shape, learner.vae) == jax.tree.map(_shape, simulated.vae), method
+        assert measures["eval/measure"].shape == measures["eval/success"].shape == (1, starts), method
+    assert "r3l" in runnable and len(runnable) > 1
+
+
+def test_a_twins_run_config_is_the_simulated_runs_at_the_same_budget_and_seed(tmp_path):
+    out = ["--out", str(tmp_path)]
+    for budget, eval_every in (
+        (["--env-steps", "20000"], 1000),
+        (["--env-steps", "20000", "--eval-every", "250"], 200),
+    ):
+        budget += ["--seed", "3", "--profile", "cpu"]
+        twin = robot.run_config(robot.parse_args(["--twin", "valve", *out, *budget]))
+        simulated = sim_train.config_from_args(
+            sim_train.parse_args(["--task", "valve", "--method", "r3l", "--seeds", "1", *out, *budget])
+        )
+        assert twin == simulated
+        assert robot.twin_eval_every(robot.parse_args(["--twin", "valve", *out, *budget]), twin) == eval_every
+    dclaw_args = robot.parse_args(["--dclaw", "/dev/ttyUSB0", "--goal-images", "x", *out, "--profile", "cpu"])
+    assert robot.twin_eval_every(dclaw_args, robot.run_config(dclaw_args)) is None
+
+
+def test_compare_runs_puts_the_evaluations_of_two_runs_side_by_side(tmp_path, capsys):
+    logged = {
+        "twin": [(0, {"eval/measure": 0.5, "eval/success": 0.0}), (10, {"eval/measure": 0.25, "eval/success": 0.5})],
+        "sim": [
+            (0, {"eval/measure": 0.5, "eval/success": 0.0, "loss": 1.0}),
+            (5, {"loss": 2.0}),  # a training record, with no evaluation
+            (10, {"eval/measure": float("nan"), "eval/success": 1.0, "loss": 3.0}),
+            (20, {"eval/measure": 0.125, "eval/success": 1.0, "loss": 4.0}),
+        ],
+    }
+    for name, records in logged.items():
+        with MetricsWriter(tmp_path / name, tensorboard=False) as writer:
+            for step, record in records:
+                writer.write(step, record)
+    assert compare_runs.main([str(tmp_path / "twin"), str(tmp_path / "sim"), "--out", str(tmp_path / "c.csv")]) == 0
+    assert (tmp_path / "c.csv").read_text().splitlines() == [
+        "step,twin/eval/measure,twin/eval/success,sim/eval/measure,sim/eval/success",
+        "0,0.5,0.0,0.5,0.0",
+        "10,0.25,0.5,,1.0",
+        "20,,,0.125,1.0",
+    ]
+    (tmp_path / "none").mkdir()
+    assert compare_runs.main([str(tmp_path / "twin"), str(tmp_path / "none")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: no evaluation logged in") and "none" in err[0]
 
 
 def _video(path: Path) -> Path:
@@ -179,6 +352,8 @@ def _video(path: Path) -> Path:
         ("empty_goals", "no goal images"),
         ("camera", "cannot be opened"),
         ("port", "/dev/no-such-port"),
+        ("eval_on_dclaw", "--eval-every evaluates in the task's simulator"),
+        ("eval_zero", "--eval-every must be >= 1"),
     ],
 )
 def test_bad_input_ends_in_one_line_before_the_robot_moves(tmp_path, capsys, case, named):
@@ -190,8 +365,10 @@ def test_bad_input_ends_in_one_line_before_the_robot_moves(tmp_path, capsys, cas
         "empty_goals": ["--twin", "valve", "--goal-images", str(tmp_path / "empty")],
         "camera": ["--dclaw", "/dev/ttyUSB0", "--camera", str(tmp_path / "none.avi"), "--goal-images", "x"],
         "port": ["--dclaw", "/dev/no-such-port", "--camera", str(_video(tmp_path / "v.avi"))],
+        "eval_on_dclaw": ["--dclaw", "/dev/ttyUSB0", "--camera", "0", "--eval-every", "100"],
+        "eval_zero": ["--twin", "valve", "--eval-every", "0"],
     }[case]
-    if case in ("camera", "port"):
+    if case in ("camera", "port", "eval_on_dclaw"):
         argv = [a if a != "x" else str(_goal_folder(tmp_path / "goals")) for a in argv]
         argv += [] if "--goal-images" in argv else ["--goal-images", str(_goal_folder(tmp_path / "goals"))]
     assert robot.main(argv + out) == 2
