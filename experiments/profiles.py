@@ -33,7 +33,9 @@ Profiles:
   Budgets: the beads' 250 K env steps per seed are where R3L holds the beads' claim (at least 6 of
   8 starts solved, mean over seeds) at each of its last seven evaluations, in that run. The free
   object's 30 K is still the budget cut to the time that the valve's sweep of five methods and 10
-  seeds took before the options (`experiments/results/valve_cpu_2core/`), at which no method learns.
+  seeds took before the options (`experiments/results/valve_cpu_2core/`), at which no method learns;
+  R3L does not learn it at 150 K either, with a VAE that holds the object's yaw (keypoints, 32x32:
+  `experiments/results/free_object_r3l_kp32_cpu_2core/`), so no budget is measured for it yet.
 - `smoke`: toy sizes that run in seconds, for tests; never for results.
 """
 
