@@ -409,14 +409,14 @@ def cached_vae(entry: Path, like: vae.VAEState) -> vae.VAEState | None:
     named in a RunError, untouched."""
     if not entry.exists():
         return None
+    refused = f"{entry} does not hold this run's pretrained VAE"
     try:
         stored = flax.serialization.from_bytes(like, entry.read_bytes())
-        fits = jax.tree.all(jax.tree.map(lambda x, y: (x.shape, x.dtype) == (y.shape, y.dtype), stored, like))
+        same_shapes = jax.tree.all(jax.tree.map(lambda x, y: (x.shape, x.dtype) == (y.shape, y.dtype), stored, like))
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
-        fits, stored = False, error
-    if not fits:
-        problem = f" ({stored})" if isinstance(stored, Exception) else ": its arrays have other shapes"
-        raise RunError(f"{entry} does not hold this run's pretrained VAE{problem}; delete it to train the VAE again")
+        raise RunError(f"{refused} ({error}); delete it to train the VAE again") from error
+    if not same_shapes:
+        raise RunError(f"{refused}: its arrays have other shapes; delete it to train the VAE again")
     return stored
 
 
@@ -434,8 +434,8 @@ def store_vae(entry: Path, config: RunConfig, state: vae.VAEState) -> None:
 
 
 def share_vae(cache: Path, config: RunConfig, state: vae.VAEState) -> None:
-    """Store a resumed run's VAE (one seed's: every seed shares it) in `cache` if it holds none of
-    its identity yet, so the methods that share it need not train it."""
+    """Store a run's VAE (one seed's: every seed shares it) in `cache` if it holds none of its
+    identity yet, so the methods that share it need not train it."""
     entry = vae_cache_entry(cache, config)
     if sharding.is_writer() and not entry.exists():
         store_vae(entry, config, state)
@@ -469,8 +469,8 @@ def pretrained_vae(
     if not np.all(np.isfinite(loss)):
         raise RunError(f"VAE pretraining diverged (non-finite loss at step {int(np.argmin(np.isfinite(loss)))})")
     logger.info("VAE pretrained: loss %.1f -> %.1f", loss[0], loss[-1])
-    if entry is not None and sharding.is_writer():
-        store_vae(entry, config, state)
+    if cache is not None:
+        share_vae(cache, config, state)
     return sharding.from_process_0(state)
 
 
