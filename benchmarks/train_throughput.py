@@ -121,6 +121,15 @@ def _per_seed(fn: Callable) -> Callable:
     return jax.jit(jax.vmap(fn))
 
 
+def xla_gflop(jitted, *args) -> float | None:
+    """The floating-point operations XLA's cost model counts in one call, in GFLOP (None where the
+    backend gives no count): against a part's time, how far it runs below the machine's peak."""
+    costs = jitted.lower(*args).compile().cost_analysis()
+    costs = costs[0] if isinstance(costs, list) else costs
+    flops = (costs or {}).get("flops")
+    return None if flops is None or flops < 0 else flops / 1e9
+
+
 def _classifier_steps_per_env_step(config: it.IterationConfig) -> float:
     """Classifier updates (all of a method's classifiers) per batched env step of the cycle."""
     turns = len(config.policies)
@@ -133,7 +142,8 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
     """Milliseconds of each part of one batched env step (all seeds vmapped), each jitted and timed
     alone: the physics, the render, the VAE's encoding of the step's pixels; of the task policy's
     update: the replay sample, the VICE reward, the RND step and the SAC step (and the whole update
-    as it runs); and the classifier's training, spread over the env steps it follows."""
+    as it runs); and the classifier's training, spread over the env steps it follows. Each learner
+    part also gives the GFLOP XLA counts in it."""
     iteration, state, goals = _start(config, seeds, "cycle")
     learner, networks, replay = iteration.learner, iteration.networks, iteration.replay
     env, batch = iteration.env, seeds * config.num_envs
@@ -145,8 +155,14 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
     sample = _per_seed(lambda policy, key: replay.sample(policy.replay, key, learner.sac.batch_size))
     samples = sample(forward, keys)
 
+    gflop = {}
+
     def timed(fn, *args) -> float:
         return 1e3 * _seconds_per_call(lambda: jax.block_until_ready(fn(*args)), calls)
+
+    def timed_learner(name: str, fn, *args) -> float:
+        gflop[name] = xla_gflop(fn, *args)
+        return timed(fn, *args)
 
     parts = {
         "physics": timed(jax.jit(jax.vmap(no_pixels.step)), bare, jnp.zeros((batch, env.action_size))),
@@ -154,16 +170,20 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
     }
     if networks.vae is not None:
         encode = _per_seed(lambda vae_state, pixels: vae.encode(networks.vae, vae_state.params, pixels))
-        parts["VAE encode"] = timed(encode, state.train.vae, state.env.obs["pixels"])
+        parts["VAE encode"] = timed_learner("VAE encode", encode, state.train.vae, state.env.obs["pixels"])
     parts["replay sample"] = timed(sample, forward, keys)
     if forward.vice is not None:
         reward = vice.make_reward(networks.vice, learner)
-        parts["VICE reward"] = timed(_per_seed(lambda p, b: reward(p.vice.params, b["obs"])), forward, samples)
+        parts["VICE reward"] = timed_learner(
+            "VICE reward", _per_seed(lambda p, b: reward(p.vice.params, b["obs"])), forward, samples
+        )
     if forward.rnd is not None:
-        parts["RND step"] = timed(_per_seed(lambda p, b: updates.rnd(p.rnd, b["obs"])[0]), forward, samples)
+        parts["RND step"] = timed_learner(
+            "RND step", _per_seed(lambda p, b: updates.rnd(p.rnd, b["obs"])[0]), forward, samples
+        )
     no_reward = jnp.zeros((seeds, learner.sac.batch_size))
-    parts["SAC step"] = timed(
-        _per_seed(lambda p, b, r, k: updates.sac(p.sac, b, r, k)[0]), forward, samples, no_reward, keys
+    parts["SAC step"] = timed_learner(
+        "SAC step", _per_seed(lambda p, b, r, k: updates.sac(p.sac, b, r, k)[0]), forward, samples, no_reward, keys
     )
     if forward.vice is not None:
 
@@ -173,13 +193,21 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
                 updates.vice, policy.vice, goals.forward, replay, policy.replay, learner.vice.batch_size, key
             )[0]
 
-        parts["VICE training"] = _classifier_steps_per_env_step(config) * timed(
-            _per_seed(classifier_step), state.train, keys
+        per_env_step = _classifier_steps_per_env_step(config)
+        parts["VICE training"] = per_env_step * timed_learner(
+            "VICE training", _per_seed(classifier_step), state.train, keys
         )
+        if gflop["VICE training"] is not None:
+            gflop["VICE training"] *= per_env_step
     update = iteration.parts.policy_updates["forward"]
     # The replay is read, not written: leaving it out of the outputs keeps a copy of it out of the time.
     policy_step = _per_seed(lambda p, k: update(p, k)[0].replace(replay=None))
-    return {"renderer": env.renderer, "ms": parts, "task_policy_update_ms": timed(policy_step, forward, keys)}
+    return {
+        "renderer": env.renderer,
+        "ms": parts,
+        "gflop": gflop,
+        "task_policy_update_ms": timed(policy_step, forward, keys),
+    }
 
 
 def main() -> None:
@@ -313,6 +341,12 @@ def parts_lines(config: it.IterationConfig, seeds: int, conv: dict, parts: dict,
         f"{seeds:>5} {conv_name(conv):>38} parts of one env step, ms: {listed} (sum {sum(ms.values()):.2f}); "
         f"the whole task-policy update {parts['task_policy_update_ms']:.2f} (render: {parts['renderer']})"
     ]
+    counted = {name: value for name, value in parts.get("gflop", {}).items() if value is not None}
+    if counted:
+        rates = ", ".join(
+            f"{name} {value:.3g} ({value / ms[name] * 1e3:.3g} GFLOP/s)" for name, value in counted.items()
+        )
+        lines.append(f"{seeds:>5} {conv_name(conv):>38} XLA's count of one env step's learner parts, GFLOP: {rates}")
     steps_per_cycle = config.turn_length * len(config.policies)
     for row in cycles:
         per_step = 1e3 * row["seconds_per_cycle"] / steps_per_cycle
