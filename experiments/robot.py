@@ -21,7 +21,8 @@ its scene, so no evaluation.
 The actor's control loop runs at real-time priority (`--realtime-priority`, SCHED_FIFO 10 by
 default; without the privilege it warns and runs at ordinary priority) and records the period it
 keeps in `<out>/actor_period.json` (`envs.robot.timing`: median, p99 and max deviation from 100 ms,
-late steps, each step's work, the safety events), every minute and when it stops.
+late steps, each step's work, the safety events), every minute (`--period-report-every` steps) and
+when it stops.
 
 A port or camera that cannot be opened, a goal folder without a usable image, or a latency or speed
 the clock cannot keep ends with one line naming it and exit status 2, before the hand moves.
@@ -121,6 +122,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--params", help="parameters endpoint (default ipc://<out>/params)")
     parser.add_argument("--actor-steps", type=int, help="stop the actor after this many control steps")
     parser.add_argument(
+        "--period-report-every",
+        type=int,
+        default=ActorSettings.report_every,
+        metavar="N",
+        help=f"control steps between the actor's writes of <out>/{PERIOD_FILE} (default {ActorSettings.report_every})",
+    )
+    parser.add_argument(
         "--realtime-priority",
         type=int,
         default=DEFAULT_REALTIME_PRIORITY,
@@ -140,7 +148,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--dclaw needs --goal-images: a real robot's reward comes from photos of success")
     if not 0 <= args.realtime_priority <= 99:
         parser.error("--realtime-priority must lie in 0..99")
-    for name in ("env_steps", "updates_per_transition", "checkpoint_every", "actor_steps", "capture_goals"):
+    for name in (
+        "env_steps",
+        "updates_per_transition",
+        "checkpoint_every",
+        "actor_steps",
+        "period_report_every",
+        "capture_goals",
+    ):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     args.out = None if args.out is None else Path(args.out).absolute()
@@ -264,8 +279,9 @@ def actor_main(args: argparse.Namespace, parts: Parts, robot, done=lambda: False
     stop_on_signals(hand)
     link = transport.ActorLink(*endpoints(args))
     period_file, actor = args.out / PERIOD_FILE, None
+    settings = ActorSettings(seed=args.seed, period_file=period_file, report_every=args.period_report_every)
     try:
-        actor = Actor(parts, hand, link, ActorSettings(seed=args.seed, period_file=period_file))
+        actor = Actor(parts, hand, link, settings)
         # The control thread alone, and only now: the threads started before keep ordinary priority
         # (ZeroMQ's, which can abort when started from a real-time thread; XLA's; the watchdog's),
         # as does the learner, started before.

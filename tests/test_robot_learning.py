@@ -1,7 +1,7 @@
-"""The actor/learner split on the twin: the outbox and sequence rules, a learner killed and
-restarted under a running actor (which records its control period) and then that actor replaced,
-the learner's evaluation in the simulator beside a simulated run's, and the CLI's refusals of bad
-input."""
+"""The actor/learner split on the twin: the outbox and sequence rules, an actor process killed and
+replaced under a running learner and then the learner process killed and restarted under the new
+actor (each actor recording its control period), the learner's evaluation in the simulator beside a
+simulated run's, and the CLI's refusals of bad input."""
 
 import json
 import os
@@ -20,11 +20,9 @@ from PIL import Image
 import envs
 from envs import dclaw
 from envs import goals as goal_data
-from envs.robot import SafeRobot, joint_limits, make_twin
 from experiments import compare_runs, robot
 from experiments import train as sim_train
 from experiments.profiles import make_run_config
-from experiments.robot_actor import Actor, ActorSettings
 from experiments.robot_learner import (
     Learner,
     LearnerError,
@@ -117,76 +115,92 @@ def _noise_vae_images(run: Path, parts) -> None:
     )
 
 
-def _learner(argv: list[str]) -> subprocess.Popen:
+def _process(argv: list[str], role: str) -> subprocess.Popen:
+    """`experiments.robot` as the `role` given (learner or actor), on the CPU."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    return subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", "learner"], cwd=REPO, env=env)
+    return subprocess.Popen([sys.executable, "-m", "experiments.robot", *argv, "--role", role], cwd=REPO, env=env)
 
 
-def _step_until(actor: Actor, done, seconds: float, step: bool = True) -> None:
+def _wait_for(done, running: tuple[subprocess.Popen, ...], seconds: float = 600) -> None:
+    """Poll until `done()`, failing at once if a process of `running` exits first (`done` needs it).
+    The default allows for a learner and an actor starting side by side on a loaded 2-core machine."""
     deadline = time.monotonic() + seconds
     while not done():
+        assert all(process.poll() is None for process in running), "a process the wait needs has exited"
         assert time.monotonic() < deadline, "timed out"
-        if not (step and actor.step()):
-            time.sleep(0.05)
-        time.sleep(0.005)  # an unpaced twin would otherwise take a core from the learner
+        time.sleep(0.05)
+
+
+def _recorded_steps(period_file: Path) -> int:
+    """The control steps an actor's last record of its period counts; -1 before it writes one."""
+    return json.loads(period_file.read_text())["steps"] if period_file.exists() else -1
+
+
+def _evaluated_at(run: Path) -> list[int]:
+    return [record["step"] for record in read_metrics(run)]
 
 
 def test_a_learner_or_an_actor_killed_and_restarted_leaves_every_transition_once(tmp_path):
-    """Transitions 0..59 of the twin reach the learner's replay in order, each once, although
-    the learner is SIGKILLed mid-run (the actor acting on meanwhile) and started again, and then the
-    actor dies (its link gone with whatever it had not sent) and a new one takes over the hand; the
-    first actor writes its control period's record as it goes."""
+    """Transitions 0..59 of the twin reach the learner's replay in order, each once, its checkpoint
+    and evaluation log intact, although, learner and actor each a process of their own, the actor is
+    SIGKILLed while the learner receives and a new one takes over the hand (numbering on from what
+    the learner holds), and then the learner is SIGKILLed past its checkpoint at 25 (the new actor
+    acting on meanwhile) and started again; the killed actor left its control period's record."""
     run, goals = tmp_path / "run", _goal_folder(tmp_path / "goals")
     argv = ["--twin", "valve", "--profile", "smoke", "--out", str(run), "--goal-images", str(goals)]
     argv += ["--env-steps", "60", "--checkpoint-every", "25"]
-    args = robot.parse_args(argv)
-    parts = make_parts(robot.run_config(args))
-    size = parts.config.iteration.image_size
-    twin = make_twin("valve", speed=None, image_size=size)
+    parts = make_parts(robot.run_config(robot.parse_args(argv)))
     _noise_vae_images(run, parts)
-    link = transport.ActorLink(*robot.endpoints(args))
-    period_file = run / robot.PERIOD_FILE
-    settings = ActorSettings(period_file=period_file, report_every=10)
-    actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link, settings)
-    learner = _learner(argv)
+    # The twin at real time, at ordinary priority on a shared machine; its record of the period every
+    # 5 steps is where the test reads how far an actor has got.
+    report_every, period_file = 5, run / robot.PERIOD_FILE
+    actor_argv = [*argv, "--realtime-priority", "0", "--period-report-every", str(report_every)]
+    # At most 50 steps: the new actor must make at least 50..59.
+    learner, actor = _process(argv, "learner"), _process([*actor_argv, "--actor-steps", "50"], "actor")
+    processes = [learner, actor]
     try:
-        _step_until(actor, lambda: actor.seq == 35, 300)
-        _step_until(actor, lambda: actor.receive() or actor.status.held == 34, 300, step=False)
-        # Killed holding 0..34, its checkpoint at 25: 25..34 must come again from the actor, and the
-        # evaluation logged at 30 is cut from the log and made again.
+        # Killed 20 steps in, ahead of the learner, which works through what it sent while the new
+        # actor starts; what it had not sent is lost with it.
+        _wait_for(lambda: _recorded_steps(period_file) >= 4 * report_every - 1, (learner, actor))
+        actor.send_signal(signal.SIGKILL)
+        assert actor.wait() == -signal.SIGKILL
+        killed = json.loads(period_file.read_text())
+        period_file.unlink()
+        actor = _process(actor_argv, "actor")
+        processes.append(actor)
+        # Killed past its checkpoint at 25 and its evaluation at 30: the transitions after 24 must
+        # come again from the actor, and the evaluation at 30 is cut from the log and made again.
+        _wait_for(lambda: 30 in _evaluated_at(run) and _recorded_steps(period_file) >= 0, (learner, actor))
         learner.send_signal(signal.SIGKILL)
         learner.wait()
-        before = actor.steps
-        for _ in range(20):
-            assert actor.step()  # no learner: the actor acts on its last policy
-        assert actor.steps == before + 20
-        learner = _learner(argv)
-        _step_until(actor, lambda: actor.receive() or actor.status.held >= 44, 300)
-        # The actor dies as a killed process does: its socket closes, unsent transitions and its
-        # outbox are lost. A new actor numbers on from what the learner holds.
-        first_actor_steps = actor.steps
-        link.close()
-        link = transport.ActorLink(*robot.endpoints(args))
-        twin = make_twin("valve", speed=None, image_size=size)
-        actor = Actor(parts, SafeRobot(twin, joint_limits(twin.env.mj_model)), link)
-        _step_until(actor, lambda: learner.poll() is not None, 300)
+        acted = _recorded_steps(period_file)
+        # No learner: the actor acts on its last policy.
+        _wait_for(lambda: _recorded_steps(period_file) >= acted + 2 * report_every, (actor,))
+        learner = _process(argv, "learner")
+        processes.append(learner)
+        _wait_for(lambda: learner.poll() is not None, (actor,))
         assert learner.returncode == 0
+        actor.send_signal(signal.SIGTERM)  # it parks the hand and writes its record as the checkpoint is read
+        state = initial_state(parts, run)
+        assert actor.wait(timeout=60) == 0
     finally:
-        if learner.poll() is None:
-            learner.kill()
-        link.close()
-    state = initial_state(parts, run)
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
     assert int(state.held) == 59
     assert counters.to_int(state.train.env_steps) == 60
     replay = state.train.forward.replay
     seqs = np.asarray(replay.transitions["seq"][: int(replay.num_segments)]).ravel()
     assert seqs.tolist() == list(range(60))
-    written = json.loads(period_file.read_text())  # the first actor's last write of every 10 steps
-    assert written["steps"] % 10 == 9 and written["steps"] <= first_actor_steps
-    assert written["target_period_ms"] is None  # an unpaced twin: periods, but no deviation from one
-    assert written["period_ms"]["median"] > 0 and 0 < written["step_work_ms"]["median"] <= written["period_ms"]["max"]
-    assert written["safety_events"] == sum(written["safety_events_by_kind"].values())
-    assert actor.period_report()["steps"] == actor.steps
+    # The killed actor's last write of every 5 steps.
+    assert killed["steps"] % report_every == report_every - 1 and killed["control_thread"] == "ordinary"
+    assert killed["target_period_ms"] == 100 and killed["period_ms"]["median"] > 0
+    assert 0 < killed["step_work_ms"]["median"] <= killed["period_ms"]["max"]
+    stopped = json.loads(period_file.read_text())  # the new actor's, written as it stopped
+    assert stopped["steps"] >= acted + 2 * report_every
+    for record in (killed, stopped):
+        assert record["safety_events"] == sum(record["safety_events_by_kind"].values())
     # Evaluated every cycle of 10 transitions by default (the smoke profile's interval, as a simulated
     # run rounds it), each once: the one at 30, after checkpoint 25, was written again after the kill.
     evaluations = read_metrics(run)
