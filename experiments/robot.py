@@ -294,8 +294,9 @@ def actor_main(args: argparse.Namespace, parts: Parts, robot, done=lambda: False
                 refused,
             )
         while not done() and (args.actor_steps is None or actor.steps < args.actor_steps):
-            if not actor.step():
-                time.sleep(PERIOD / 2)  # no policy yet: the watchdog holds the hand meanwhile
+            if not actor.step():  # no policy yet: the watchdog holds the hand, and parks it on a stop
+                hand.raise_if_parked()
+                time.sleep(PERIOD / 2)
         hand.request_stop("the actor's run ended")
         hand.check()
     except RobotStopped as stop:

@@ -208,6 +208,27 @@ def test_a_learner_or_an_actor_killed_and_restarted_leaves_every_transition_once
     assert all(0 <= record["eval/success/seed_0"] <= 1 and record["eval/measure"] is not None for record in evaluations)
 
 
+def test_an_actor_waiting_for_its_first_policy_parks_and_ends_on_a_stop(tmp_path):
+    """No learner has sent a policy: the watchdog holds the hand, and a stop file parks it and ends
+    the actor's run then, not only once a policy arrives."""
+    run = tmp_path / "run"
+    args = robot.parse_args(["--twin", "valve", "--profile", "smoke", "--out", str(run), "--realtime-priority", "0"])
+    config = robot.run_config(args)
+    twin = robot.open_robot(args, config.iteration.image_size)
+    run.mkdir()
+    (run / robot.STOP_FILE).touch()
+    polls = []
+
+    def waited_too_long() -> bool:  # bounds the wait, so that an actor that would wait on fails instead
+        polls.append(None)
+        return len(polls) > 2000  # 100 s of polls every half period
+
+    robot.actor_main(args, make_parts(config), twin, done=waited_too_long)
+    assert len(polls) <= 2000
+    report = json.loads((run / robot.PERIOD_FILE).read_text())
+    assert report["steps"] == 0 and report["safety_events_by_kind"]["parked"] == 1
+
+
 def _received(count: int, size: int) -> list[dict]:
     """`count` transitions of random observations and actions, as the learner receives them."""
     rng = np.random.default_rng(0)

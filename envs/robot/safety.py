@@ -129,14 +129,18 @@ class SafeRobot:
         `RobotStopped` once the hand has been parked."""
         with self._lock:
             self._park_if_asked()
-            if self.stopped:
-                raise RobotStopped(f"the hand is parked: {self._stop_cause}")
+            self.raise_if_parked()
             targets, clean, non_finite = action_to_targets(action, self.robot.read_joints())
             if non_finite:
                 self._event("non_finite_action", "an action with non-finite entries; they were set to 0")
             self._send(targets)
             self.last_action_time, self.holding = self.clock.now(), False
             return clean
+
+    def raise_if_parked(self) -> None:
+        """`RobotStopped` once the hand has been parked, by `act` or by the watchdog's `check`."""
+        if self.stopped:
+            raise RobotStopped(f"the hand is parked: {self._stop_cause}")
 
     def check(self) -> None:
         """The watchdog's poll: park on a stop request; hold when the last action is too old."""
