@@ -130,6 +130,13 @@ def xla_gflop(jitted, *args) -> float | None:
     return None if flops is None or flops < 0 else flops / 1e9
 
 
+def dense_matmul_gflops(size: int = 1024, calls: int = 20) -> float:
+    """GFLOP/s of one large float32 matmul under XLA on this machine: near the most any part attains."""
+    a = jnp.ones((size, size), jnp.float32)
+    matmul = jax.jit(jnp.matmul)
+    return 2 * size**3 / _seconds_per_call(lambda: jax.block_until_ready(matmul(a, a)), calls) / 1e9
+
+
 def _classifier_steps_per_env_step(config: it.IterationConfig) -> float:
     """Classifier updates (all of a method's classifiers) per batched env step of the cycle."""
     turns = len(config.policies)
@@ -271,6 +278,8 @@ def main() -> None:
         "rows": [],
     }
     print(f"{report['device']} ({report['backend']}), {args.method} on {args.task}, profile {args.profile}")
+    report["dense_matmul_gflops"] = dense_matmul_gflops()
+    print(f"a 1024x1024 float32 matmul under XLA here: {report['dense_matmul_gflops']:.1f} GFLOP/s")
     header = f"{'seeds':>5} {'variant':>38} {'program':>8} {'env steps/s/seed':>17} {'grad steps/s/seed':>18}"
     print(f"{header} {'first cycle s':>14}")
     for seeds in args.seeds:
