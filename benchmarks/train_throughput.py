@@ -121,10 +121,11 @@ def _per_seed(fn: Callable) -> Callable:
     return jax.jit(jax.vmap(fn))
 
 
-def xla_gflop(jitted, *args) -> float | None:
-    """The floating-point operations XLA's cost model counts in one call, in GFLOP (None where the
-    backend gives no count): against a part's time, how far it runs below the machine's peak."""
-    costs = jitted.lower(*args).compile().cost_analysis()
+def xla_gflop(compiled) -> float | None:
+    """The floating-point operations XLA's cost model counts in one call of a compiled program, in
+    GFLOP (None where the backend gives no count): against a part's time, how far it runs below the
+    machine's peak."""
+    costs = compiled.cost_analysis()
     costs = costs[0] if isinstance(costs, list) else costs
     flops = (costs or {}).get("flops")
     return None if flops is None or flops < 0 else flops / 1e9
@@ -168,8 +169,9 @@ def time_parts(config: it.IterationConfig, seeds: int, calls: int) -> dict:
         return 1e3 * _seconds_per_call(lambda: jax.block_until_ready(fn(*args)), calls)
 
     def timed_learner(name: str, fn, *args) -> float:
-        gflop[name] = xla_gflop(fn, *args)
-        return timed(fn, *args)
+        compiled = fn.lower(*args).compile()  # counted and timed: one compile for both
+        gflop[name] = xla_gflop(compiled)
+        return timed(compiled, *args)
 
     parts = {
         "physics": timed(jax.jit(jax.vmap(no_pixels.step)), bare, jnp.zeros((batch, env.action_size))),

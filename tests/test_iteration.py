@@ -293,8 +293,8 @@ def test_train_throughput_counts_a_parts_flops_as_xla_does():
     from benchmarks.train_throughput import xla_gflop
 
     m, k, n = 64, 32, 16
-    matmul = jax.jit(jnp.matmul)
-    assert xla_gflop(matmul, jnp.ones((m, k)), jnp.ones((k, n))) == pytest.approx(2 * m * k * n / 1e9)
+    matmul = jax.jit(jnp.matmul).lower(jnp.ones((m, k)), jnp.ones((k, n))).compile()
+    assert xla_gflop(matmul) == pytest.approx(2 * m * k * n / 1e9)
 
 
 def test_train_throughput_summary_sets_vmapped_seeds_against_one_run_per_seed():
