@@ -432,15 +432,18 @@ def begin_turn(parts: Parts, run: RunState, name: str) -> RunState:
     return run.replace(env=env_state, train=run.train.replace(key=key))
 
 
-def end_turn(parts: Parts, run: RunState, name: str) -> RunState:
-    """The state the turn ended in completes the segment, which enters the policy's replay."""
+def end_turn(parts: Parts, run: RunState, name: str) -> tuple[RunState, dict]:
+    """The state the turn ended in completes the segment, which enters the policy's replay. Metrics:
+    the task's measure in that state, the end of a training path as an evaluation rollout's end is
+    the end of its path (the training-time measure the paper's Fig. 4 counts)."""
     train = run.train
     last = observe(parts.config, parts.networks, run.env, train.vae)
     observations = _write(run.segment.observations, parts.config.turn_length, last)
     owner = replay_owner(train, name)
     policy = getattr(train, owner)
     policy = policy.replace(replay=parts.replay.add(policy.replay, observations, run.segment.transitions))
-    return run.replace(train=train.replace(**{owner: policy}), turn_step=jnp.zeros((), jnp.int32))
+    run = run.replace(train=train.replace(**{owner: policy}), turn_step=jnp.zeros((), jnp.int32))
+    return run, {"train/turn_end_measure": jnp.mean(run.env.metrics["eval_measure"].astype(jnp.float32))}
 
 
 def classifier_training_step(parts: Parts, run: RunState, goals: GoalExamples) -> tuple[RunState, dict]:
@@ -530,7 +533,7 @@ class Pieces:
 
     begin_turn: Callable[[RunState, str], RunState]
     env_step: Callable[[RunState, str], tuple[RunState, dict]]
-    end_turn: Callable[[RunState, str], RunState]
+    end_turn: Callable[[RunState, str], tuple[RunState, dict]]
     classifier_training_step: Callable[[RunState, GoalExamples], tuple[RunState, dict]]
     repeat: Callable[[Callable, RunState, int], tuple[RunState, dict]]
     mean: Callable[[list[dict]], dict]
@@ -546,8 +549,8 @@ def run_cycle(config: IterationConfig, pieces: Pieces, run: RunState, goals: Goa
         run = pieces.begin_turn(run, policy.name)
         step = functools.partial(pieces.env_step, name=policy.name)
         run, turn_metrics = pieces.repeat(step, run, config.turn_length)
-        metrics.update(_prefixed(policy.metrics_prefix, turn_metrics))
-        run = pieces.end_turn(run, policy.name)
+        run, end_metrics = pieces.end_turn(run, policy.name)
+        metrics.update(_prefixed(policy.metrics_prefix, turn_metrics | end_metrics))
         if trains_classifiers_after(config, turn):
             run, trained = pieces.repeat(lambda r: pieces.classifier_training_step(r, goals), run, config.vice_steps)
             classifier_metrics.append(trained)

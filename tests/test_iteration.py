@@ -105,6 +105,7 @@ def test_every_method_runs_with_finite_metrics(name, examples):
         assert np.shape(value) == (SEEDS,), key
     two_policies = methods.get(name).second is not None
     assert "forward/sac/critic_loss" in metrics and "forward/train/eval_measure" in metrics
+    assert "forward/train/turn_end_measure" in metrics
     assert ("perturb/sac/critic_loss" in metrics) == two_policies
     assert counters.to_int(jax.tree.map(lambda x: x[0], state.train.env_steps)) == 2 * iteration.env_steps_per_cycle
     # One buffer D (Algorithm 1) holds every turn of both policies.
@@ -238,7 +239,7 @@ class Recorder:
         return it.Pieces(
             begin_turn=lambda run, name: self.record(f"begin {name}", run),
             env_step=lambda run, name: (run, self.record(f"step {name}", {"steps": 1.0})),
-            end_turn=lambda run, name: self.record(f"end {name}", run),
+            end_turn=lambda run, name: (run, self.record(f"end {name}", {"turn_end_measure": 0.5})),
             classifier_training_step=lambda run, goals: (run, self.record("classifiers", {"vice/loss": 2.0})),
             repeat=repeat,
             mean=mean,
@@ -253,7 +254,8 @@ def test_a_cycle_runs_each_policys_turn_and_trains_the_classifiers_at_their_cade
     after_the_turn = ["classifiers"] * 2 if cadence == "turn" else []
     forward = ["begin forward", *["step forward"] * H, "end forward", *after_the_turn]
     assert recorder.ran == [*forward, "begin second", *["step second"] * H, "end second", "classifiers", "classifiers"]
-    assert metrics == {"forward/steps": 1.0, "perturb/steps": 1.0, "vice/loss": 2.0}
+    turn_ends = {"forward/turn_end_measure": 0.5, "perturb/turn_end_measure": 0.5}
+    assert metrics == {"forward/steps": 1.0, "perturb/steps": 1.0, **turn_ends, "vice/loss": 2.0}
     no_classifier = Recorder()
     it.run_cycle(small_config("sac_true"), no_classifier.pieces(), None, None)
     assert no_classifier.ran == ["begin forward", *["step forward"] * H, "end forward"]
@@ -273,8 +275,9 @@ def test_an_env_step_writes_its_turn_and_updates_only_once_a_turn_is_stored():
     assert counters.to_int(run.train.grad_steps) == 0 and np.isnan(metrics["sac/critic_loss"])
     for _ in range(H - 1):
         run, _ = step(run)
-    run = it.end_turn(parts, run, "forward")
+    run, end_metrics = it.end_turn(parts, run, "forward")
     assert int(run.train.forward.replay.num_segments) == 1 and int(run.turn_step) == 0
+    assert end_metrics["train/turn_end_measure"] == pytest.approx(float(np.mean(run.env.metrics["eval_measure"])))
     run, metrics = step(run)
     assert counters.to_int(run.train.grad_steps) == 2 and np.isfinite(metrics["sac/critic_loss"])
 
