@@ -527,7 +527,7 @@ def metrics_writer(run_dir: Path, resume: bool, restored: int | None):
 
 def seed_means(metrics: dict) -> dict:
     record = {name: float(np.mean(value)) for name, value in metrics.items()}
-    for name in ("eval/measure", "eval/success", "forward/train/eval_measure"):
+    for name in ("eval/measure", "eval/success", "forward/train/eval_measure", "forward/train/turn_end_measure"):
         if name in metrics:
             per_seed = np.asarray(metrics[name]).reshape(len(np.atleast_1d(metrics[name])), -1).mean(axis=1)
             record.update({f"{name}/seed_{i}": float(v) for i, v in enumerate(per_seed)})

@@ -82,31 +82,39 @@ def test_steps_to_threshold_needs_a_whole_window_below():
     assert steps_to_threshold(steps, np.full(40, 0.5), 0.5, 10) is None  # strictly below
 
 
-def test_fig4_cells_count_the_evaluation_measure():
-    def run(method, evaluation, training):
-        def series(values):
-            return Series(np.arange(len(values)) * EVAL_EVERY, np.tile(values, (SEEDS, 1)))
+def test_fig4_cells_count_the_training_time_measure():
+    def series(values, every):
+        return Series(np.arange(1, len(values) + 1) * every, np.tile(values, (SEEDS, 1)))
 
+    def run(method, evaluation, training, starts_late=False):
         empty = Series(np.zeros(0, np.int64), np.zeros((SEEDS, 0)))
-        return Run("free_object", method, Path(method), True, 2000, series(evaluation), empty, series(training))
+        training = series(training, CYCLE)
+        return Run("free_object", method, Path(method), True, 2000, series(evaluation, EVAL_EVERY), empty, training,
+                   training_starts_late=starts_late)  # fmt: skip
 
+    at_goal_from_10 = np.where(np.arange(40) < 10, 5.0, 0.05)
     runs = {
-        # Solved from every start by its third evaluation, while its episodes' mean stays high.
-        "sac_state_true_resets": run("sac_state_true_resets", [0.6, 0.3, 0.1, 0.05, 0.0], np.full(5, 0.4)),
-        # Parks the object at the goal in training, and fails from the evaluation starts.
-        "sac_pixels_vice_reset_free": run("sac_pixels_vice_reset_free", np.full(5, 0.5), np.zeros(5)),
+        # Every turn ends at the goal from its 11th on, while it still misses from some evaluation starts.
+        "sac_state_true_resets": run("sac_state_true_resets", np.full(4, 0.3), at_goal_from_10),
+        # Parks the object near the goal in training, and fails from the evaluation starts.
+        "sac_pixels_vice_reset_free": run("sac_pixels_vice_reset_free", np.full(4, 0.7), np.full(40, 0.2)),
+        # Resumed by a version that logs the measure: where it first fell below is unknown.
+        "sac_state_vice_resets": run("sac_state_vice_resets", np.full(4, 0.1), np.zeros(40), starts_late=True),
     }
     cells = {cell.method: cell for cell in fig4_cells(runs)}
-    assert cells["sac_state_true_resets"].steps == 2 * EVAL_EVERY
-    assert cells["sac_state_true_resets"].lowest == 0.0
+    assert cells["sac_state_true_resets"].steps == (10 + SMOOTHING_WINDOW) * CYCLE
+    assert cells["sac_state_true_resets"].lowest == pytest.approx(0.05)
+    assert cells["sac_state_true_resets"].last_evaluation == pytest.approx(0.3)
     assert cells["sac_pixels_vice_reset_free"].steps is None
-    assert cells["sac_pixels_vice_reset_free"].lowest == 0.5
+    assert cells["sac_pixels_vice_reset_free"].lowest == pytest.approx(0.2)
+    assert cells["sac_state_vice_resets"].steps is None and cells["sac_state_vice_resets"].lowest is None
     assert cells["sac_pixels_true_resets"].lowest is None
     outcomes = {method: cell.outcome for method, cell in cells.items()}
     assert len(outcomes) == 8 and set(outcomes) == {cell.name for cell in methods.FIG4_CELLS}
     assert outcomes["sac_state_true_resets"] == "reached"
     assert outcomes["sac_pixels_vice_reset_free"] == "not reached"
-    assert sum(o == "no run" for o in outcomes.values()) == 6
+    assert outcomes["sac_state_vice_resets"] == "no training-time record"
+    assert sum(o == "no run" for o in outcomes.values()) == 5
 
 
 def test_fig5_method_choice():
@@ -139,7 +147,10 @@ def write_run(run_dir: Path, train_curve, eval_curve, env_steps: int, complete: 
     with MetricsWriter(run_dir, tensorboard=False) as writer:
         writer.write(0, train.seed_means(evaluation(0)))
         for step in range(CYCLE, env_steps + 1, CYCLE):
-            metrics = {"forward/train/eval_measure": train_curve(step) + offsets, "forward/sac/alpha": np.ones(SEEDS)}
+            measure = train_curve(step) + offsets
+            # The mean over a turn's steps runs above its end: the figures count the end.
+            metrics = {"forward/train/turn_end_measure": measure, "forward/train/eval_measure": measure + 1.0}
+            metrics["forward/sac/alpha"] = np.ones(SEEDS)
             if step % EVAL_EVERY == 0:
                 metrics |= evaluation(step)
             writer.write(step, train.seed_means(metrics))
@@ -160,8 +171,8 @@ def make_sweep(sweep: Path) -> Path:
     write_run(sweep / "valve/vice_vae", decaying(2.0, 0.1), decaying(2.0, 0.8), 1000, complete=False)
     write_run(sweep / "free_object/r3l", decaying(1.0, 0.1), decaying(1.0, 0.3), 2000)
     write_run(sweep / "free_object/vice", decaying(1.0, 0.1), decaying(1.0, 0.9), 2000)
-    # Reaches the threshold at its evaluation at 1000.
-    write_run(sweep / "free_object/sac_state_true_resets", decaying(1, 0.2), lambda s: 5.0 if s < 1000 else 0.05, 2000)
+    # Its turns end at the goal from step 1000 on.
+    write_run(sweep / "free_object/sac_state_true_resets", lambda s: 5.0 if s < 1000 else 0.05, decaying(1, 0.2), 2000)
     write_run(sweep / "free_object/sac_pixels_vice_reset_free", lambda s: 0.5, decaying(1.0, 0.9), 2000)
     write_run(sweep / "free_object/sac_state_true_reset_free", decaying(1.0, 0.3), decaying(1, 0.5), 1000, False)
     return sweep
@@ -236,15 +247,18 @@ def test_fig4_outputs(sweep, drawn):
     rows = {r["method"]: r for r in read_csv(sweep / "figures/fig4_free_object.csv")}
     assert len(rows) == 8
     assert rows["sac_state_true_resets"]["outcome"] == "reached"
-    assert rows["sac_state_true_resets"]["steps_to_threshold"] == "1000"
+    # The first trailing window wholly from step 1000 on ends 9 records later.
+    reached = 1000 + (SMOOTHING_WINDOW - 1) * CYCLE
+    assert rows["sac_state_true_resets"]["steps_to_threshold"] == str(reached)
     assert rows["sac_pixels_vice_reset_free"]["outcome"] == "not reached"
     assert rows["sac_pixels_vice_reset_free"]["steps_to_threshold"] == ""
+    assert float(rows["sac_pixels_vice_reset_free"]["lowest_training_measure"]) == pytest.approx(0.5)
+    assert float(rows["sac_pixels_vice_reset_free"]["last_evaluation_measure"]) > FIG4_THRESHOLD
     assert rows["sac_state_true_reset_free"]["complete"] == "0"
     assert rows["sac_pixels_true_resets"]["outcome"] == "no run"
-    assert rows["sac_pixels_true_resets"]["lowest_evaluation_measure"] == ""
-    assert float(rows["sac_pixels_vice_reset_free"]["lowest_evaluation_measure"]) > FIG4_THRESHOLD
+    assert rows["sac_pixels_true_resets"]["lowest_training_measure"] == ""
     table = (sweep / "figures/fig4_free_object.md").read_text()
-    assert "1,000" in table and "not reached (incomplete)" in table and "no run" in table
+    assert f"{reached:,}" in table and "not reached (incomplete)" in table and "no run" in table
 
 
 def test_fig5_outputs(sweep, drawn):

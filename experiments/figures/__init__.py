@@ -17,9 +17,9 @@ it is incomplete until every reset state has run to the end.
 - `drawing`: the labels, colours, number formats and canvas every figure and table shares.
 - `fig7`: evaluation measure against env steps per seed, one line per method: the mean over seeds
   with a 95 % percentile-bootstrap band; the final values (each run's last evaluation) as a table.
-- `fig4`: env steps until the evaluation measure of the task policy (mean over the evaluation starts
-  and seeds) first falls below `FIG4_THRESHOLD`, per SAC cell, and the lowest value it reached (it
-  ranks cells that never reach the threshold).
+- `fig4`: env steps until the training-time measure of the task policy (the task's measure at the end
+  of each of its turns, mean over seeds, smoothed) first falls below `FIG4_THRESHOLD`, per SAC cell,
+  the lowest value it reached (it ranks cells that never reach the threshold) and the last evaluation.
 - `fig5`: training-time against evaluation measure of one reset-free single-goal method (`vice`).
 - `summary`: summary.md, every figure embedded and every table inlined.
 - `write`: all of it written at once; nothing is written unless every run reads cleanly.

@@ -1,12 +1,12 @@
-"""Fig. 4: env steps until each SAC cell's evaluation measure first falls below `FIG4_THRESHOLD`.
+"""Fig. 4: env steps until each SAC cell's training-time measure first falls below `FIG4_THRESHOLD`.
 
-The measure is the task policy's evaluation (its mean action from every evaluation start of the task,
-measured at the end of the rollout), mean over the starts and seeds, at each evaluation of the run; a
-cell also shows the lowest value it reached, which ranks the cells that never reach the threshold.
-The training-time measure would not put the cells on one footing: an episodic cell's averages each
-episode from a fresh start, transient included, while a reset-free cell's is wherever the object
-sits, low once the policy keeps it near the goal whatever it could do from elsewhere (Fig. 5's
-point). One bar chart, CSV and Markdown table per task with a Fig. 4 cell.
+As the paper's Fig. 4, the measure is the training performance: the task's measure at the end of each of
+the task policy's turns (a training path's final value), mean over seeds, as a trailing mean over
+`SMOOTHING_WINDOW` training records. A cell also shows the lowest value it reached, which ranks the
+cells that never reach the threshold, and its last evaluation measure (from the task's evaluation
+starts), which is Fig. 5's point: a reset-free cell can hold the object at the goal during training
+without learning to bring it there from elsewhere. One bar chart, CSV and Markdown table per task with
+a Fig. 4 cell.
 """
 
 from __future__ import annotations
@@ -44,23 +44,29 @@ FIG4_THRESHOLD = 0.15
 class Fig4Cell:
     method: str
     run: Run | None
-    steps: int | None  # env steps to the threshold; None: not reached, or no run
-    lowest: float | None = None  # the lowest evaluation measure; None: no evaluation yet
+    steps: int | None  # env steps to the threshold; None: not reached, not counted, or no run
+    lowest: float | None = None  # the lowest smoothed training-time measure; None: no full window yet
+    last_evaluation: float | None = None  # the last evaluation measure, mean over starts and seeds
 
     @property
     def outcome(self) -> str:
         if self.run is None:
             return "no run"
+        if self.run.training.empty or self.run.training_starts_late:
+            return "no training-time record"
         return "reached" if self.steps is not None else "not reached"
 
 
 def fig4_cell(method: str, run: Run | None) -> Fig4Cell:
-    if run is None or run.evaluation.empty:
+    if run is None:
         return Fig4Cell(method, run, None)
-    # Each evaluation already averages every start of every seed: one is enough to count.
-    measure = run.evaluation.values.mean(axis=0)
-    steps = steps_to_threshold(run.evaluation.steps, measure, FIG4_THRESHOLD, window=1)
-    return Fig4Cell(method, run, steps, lowest_smoothed(measure, window=1))
+    last_evaluation = None if run.evaluation.empty else float(run.evaluation.values[:, -1].mean())
+    if run.training.empty or run.training_starts_late:
+        # A run resumed by a version that logs the measure lacks its start: where it first fell below is unknown.
+        return Fig4Cell(method, run, None, last_evaluation=last_evaluation)
+    measure = run.training.values.mean(axis=0)
+    steps = steps_to_threshold(run.training.steps, measure, FIG4_THRESHOLD)
+    return Fig4Cell(method, run, steps, lowest_smoothed(measure), last_evaluation)
 
 
 def fig4_cells(task_runs: dict[str, Run]) -> list[Fig4Cell]:
@@ -68,8 +74,8 @@ def fig4_cells(task_runs: dict[str, Run]) -> list[Fig4Cell]:
 
 
 def fig4_outcome_text(cell: Fig4Cell) -> str:
-    if cell.run is None:
-        return "no run"
+    if cell.outcome in ("no run", "no training-time record"):
+        return cell.outcome
     text = steps_text(cell.steps) if cell.steps is not None else "not reached"
     return text + incomplete_mark(cell.run)
 
@@ -81,22 +87,25 @@ def fig4_markdown(cells: list[Fig4Cell]) -> str:
         steps_run = "–" if cell.run is None else steps_text(cell.run.last_step)
         resets = "episodic" if method.resets == "episodic" else "reset-free"
         outcome = fig4_outcome_text(cell)
-        lowest = "–" if cell.lowest is None else short_number(cell.lowest)
+        lowest, evaluation = ("–" if v is None else short_number(v) for v in (cell.lowest, cell.last_evaluation))
         rows.append(
-            [method.observation, method.forward.extrinsic, resets, outcome, lowest, steps_run, f"`{cell.method}`"]
+            [method.observation, method.forward.extrinsic, resets, outcome, lowest, evaluation, steps_run]
+            + [f"`{cell.method}`"]
         )
-    header = ["observation", "reward", "resets", f"env steps to < {FIG4_THRESHOLD}", "lowest evaluation measure"]
-    header += ["env steps run", "method"]
+    header = ["observation", "reward", "resets", f"env steps to < {FIG4_THRESHOLD}", "lowest smoothed measure"]
+    header += ["last evaluation measure", "env steps run", "method"]
     return markdown_table(header, rows)
 
 
 def fig4_csv(cells: list[Fig4Cell]) -> str:
     rows = [
         [cell.method, "" if cell.steps is None else cell.steps, cell.outcome, csv_number(cell.lowest),
-         "" if cell.run is None else cell.run.last_step, "" if cell.run is None else int(cell.run.complete)]
+         csv_number(cell.last_evaluation), "" if cell.run is None else cell.run.last_step,
+         "" if cell.run is None else int(cell.run.complete)]
         for cell in cells
     ]  # fmt: skip
-    header = ["method", "steps_to_threshold", "outcome", "lowest_evaluation_measure", "env_steps_run", "complete"]
+    header = ["method", "steps_to_threshold", "outcome", "lowest_training_measure", "last_evaluation_measure"]
+    header += ["env_steps_run", "complete"]
     return csv_text(header, rows)
 
 
@@ -116,12 +125,12 @@ def draw_fig4(task: str, cells: list[Fig4Cell]) -> Figure:
             label += "\n(incomplete)" if not cell.run.complete else ""
             ax.text(x, cell.run.last_step, label, ha="center", va="bottom", fontsize="small")
         else:
-            ax.text(x, 0, "no run", ha="center", va="bottom", fontsize="small", color="grey")
+            ax.text(x, 0, cell.outcome.replace(" ", "\n"), ha="center", va="bottom", fontsize="small", color="grey")
     ax.set_xticks(range(len(cells)), [cell_label(methods.METHODS[c.method], "\n") for c in cells], fontsize="small")
     ax.set_ylim(0, top * 1.5)  # room for the labels above the bars and the legend above them
-    ax.set_ylabel(f"env steps per seed to evaluation measure < {FIG4_THRESHOLD}")
+    ax.set_ylabel(f"env steps per seed to training-time measure < {FIG4_THRESHOLD}")
     ax.yaxis.set_major_formatter(EngFormatter(sep=""))
-    ax.set_title(f"{TASK_TITLES.get(task, task)}: evaluation {measure_label(task)}")
+    ax.set_title(f"{TASK_TITLES.get(task, task)}: training-time {measure_label(task)} at each turn's end")
     legend = [
         Patch(facecolor="grey", label="reached (env steps)"),
         Patch(facecolor="none", edgecolor="grey", hatch="//", label="not reached (bar: env steps run)"),

@@ -27,7 +27,12 @@ SUMMARY_FILE = "summary.json"
 
 EVAL_MEASURE = "eval/measure"
 EVAL_SUCCESS = "eval/success"
-TRAIN_MEASURE = "forward/train/eval_measure"
+# The training-time measure: the task's measure at the end of each of the task policy's turns, a
+# training path's final value as an evaluation rollout's is its final value (the paper's Fig. 4 and 5).
+TRAIN_MEASURE = "forward/train/turn_end_measure"
+# The mean over every step of a turn, which runs have logged from their first cycle: where a run's
+# training-time measure begins later, that run was resumed by a version that logs it.
+STEP_MEASURE = "forward/train/eval_measure"
 
 # Training records (one per cycle: H = 50 env steps per policy at the default turn length) in the trailing mean.
 SMOOTHING_WINDOW = 10
@@ -122,6 +127,8 @@ class Run:
     evaluation: Series
     success: Series
     training: Series
+    # The training-time measure was not logged from the run's first cycle on (an older version made its start).
+    training_starts_late: bool = False
     reset_goal: int | None = None  # K of a `<task>/<method>/reset_goal_<K>/` run directory
     pooled: tuple[Run, ...] = ()  # the reset states' runs whose seeds this one holds; () for one run directory
 
@@ -182,6 +189,7 @@ def load_run(run_dir: Path, reset_goal: int | None = None) -> Run:
     if (run_dir / CONFIG_FILE).exists():
         _read_json(run_dir / CONFIG_FILE)
     method_dir = run_dir if reset_goal is None else run_dir.parent
+    training, step_measure = seed_series(records, TRAIN_MEASURE), seed_series(records, STEP_MEASURE)
     return Run(
         task=method_dir.parent.name,
         method=method_dir.name,
@@ -190,7 +198,8 @@ def load_run(run_dir: Path, reset_goal: int | None = None) -> Run:
         last_step=records[-1]["step"] if records else 0,
         evaluation=seed_series(records, EVAL_MEASURE),
         success=seed_series(records, EVAL_SUCCESS),
-        training=seed_series(records, TRAIN_MEASURE),
+        training=training,
+        training_starts_late=not step_measure.empty and (training.empty or training.steps[0] > step_measure.steps[0]),
         reset_goal=reset_goal,
     )
 
@@ -255,6 +264,7 @@ def pooled_run(parts: list[Run]) -> Run:
         evaluation=pooled_series([p.evaluation for p in parts]),
         success=pooled_series([p.success for p in parts]),
         training=pooled_series([p.training for p in parts]),
+        training_starts_late=any(p.training_starts_late for p in parts),
         pooled=tuple(parts),
     )
 

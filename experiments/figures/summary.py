@@ -7,7 +7,7 @@ from pathlib import Path
 from experiments.figures.drawing import TASK_TITLES, markdown_table, status, steps_text
 from experiments.figures.fig4 import FIG4_THRESHOLD
 from experiments.figures.fig7 import fig7_final_markdown
-from experiments.figures.runs import CONFIDENCE, Run, in_figure_order, reset_state_dir
+from experiments.figures.runs import CONFIDENCE, SMOOTHING_WINDOW, Run, in_figure_order, reset_state_dir
 
 
 def run_directory_name(run: Run) -> str:
@@ -44,9 +44,10 @@ def report_markdown(sweep_dir: Path, runs, fig7_files, finals, fig4, fig5, prefi
         parts.append(f"### Final values (each run's last evaluation)\n\n{fig7_final_markdown(finals)}")
         parts.append(f"\nData: [fig7_final.csv]({prefix}fig7_final.csv)\n")
     parts.append(
-        f"\n## Fig. 4: env steps until the evaluation measure falls below {FIG4_THRESHOLD}\n\n"
-        "Evaluation measure of the task policy, mean over the evaluation starts and seeds; the env steps are "
-        "those of the first evaluation below the threshold.\n"
+        f"\n## Fig. 4: env steps until the training-time measure falls below {FIG4_THRESHOLD}\n\n"
+        "The task's measure at the end of each of the task policy's turns, mean over seeds, as a trailing mean "
+        f"over {SMOOTHING_WINDOW} training records; the env steps are those ending the first window below the "
+        "threshold. The last evaluation measure (from the task's evaluation starts) stands beside it.\n"
     )
     if not fig4:
         parts.append("No Fig. 4 cell (`sac_{state|pixels}_{true|vice}_{resets|reset_free}`) in this sweep.\n")
