@@ -1,4 +1,6 @@
-"""Every method the paper compares, as rows of one table consumed by one iteration builder.
+"""Every method the paper compares, as rows of one table consumed by one iteration builder, and one
+diagnostic beside them (`r3l_state`: R3L's two policies from the true state, which tells a task's
+reset-free scheme apart from its learning from pixels).
 
 A method says what the learner observes, which encoder SAC uses, what rewards each policy learns
 from, whether a second policy alternates with the task policy, and whether the environment is
@@ -113,7 +115,16 @@ def _fig4_cell(observation: str, reward: str, resets: str) -> Method:
 FIG4_CELLS = tuple(
     _fig4_cell(*cell) for cell in itertools.product(("state", "pixels"), ("true", "vice"), ("episodic", "none"))
 )
-METHODS: dict[str, Method] = {method.name: method for method in _MAIN + FIG4_CELLS}
+# Beside Fig. 4's state cells: with the perturbation controller instead of resets (sac_state_vice_resets)
+# or of nothing (sac_state_vice_reset_free).
+R3L_STATE = Method(
+    "r3l_state",
+    "R3L from the true state: the VICE + RND task policy and the RND perturbation controller on the state",
+    forward=PolicyRole("vice", rnd=True),
+    second=PERTURBATION,
+    observation="state",
+)
+METHODS: dict[str, Method] = {method.name: method for method in _MAIN + FIG4_CELLS + (R3L_STATE,)}
 FIG7_METHODS = ("r3l", "vice", "vice_vae", "r3l_no_vae", "reset_controller_vae")
 
 

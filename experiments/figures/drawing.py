@@ -32,6 +32,7 @@ METHOD_LABELS = {
     "r3l_no_vae": "R3L w/o VAE",
     "reset_controller_vae": "Reset Controller + VAE",
     "sac_true": "SAC, true reward (oracle)",
+    "r3l_state": "R3L from the true state",
 }
 # One colour per method name for every figure.
 METHOD_COLOURS = {
@@ -49,6 +50,7 @@ METHOD_COLOURS = {
     "sac_pixels_true_reset_free": "#8c2d6f",
     "sac_pixels_vice_resets": "#c49c94",
     "sac_pixels_vice_reset_free": "#8c564b",
+    "r3l_state": "#ff9896",
 }
 _FALLBACK_COLOURS = ("#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#31a354", "#756bb1")
 FIG4_CELL_NAMES = tuple(cell.name for cell in methods.FIG4_CELLS)
