@@ -130,7 +130,7 @@ def draw_fig4(task: str, cells: list[Fig4Cell]) -> Figure:
     ax.set_ylim(0, top * 1.5)  # room for the labels above the bars and the legend above them
     ax.set_ylabel(f"env steps per seed to training-time measure < {FIG4_THRESHOLD}")
     ax.yaxis.set_major_formatter(EngFormatter(sep=""))
-    ax.set_title(f"{TASK_TITLES.get(task, task)}: training-time {measure_label(task)} at each turn's end")
+    ax.set_title(f"{TASK_TITLES.get(task, task)}: training-time {measure_label(task)},\nat the end of each turn")
     legend = [
         Patch(facecolor="grey", label="reached (env steps)"),
         Patch(facecolor="none", edgecolor="grey", hatch="//", label="not reached (bar: env steps run)"),
