@@ -2,8 +2,8 @@
 
 Per task, `vice` (or the method `--fig5-method` names) where it ran, else the first reset-free
 single-goal method that did: a figure and a CSV where that method has metrics. The training measure
-is each seed's trailing mean over `SMOOTHING_WINDOW` cycles, thinned to at most `MAX_CURVE_POINTS`
-points.
+(the task's measure at the end of each turn, `runs.TRAIN_MEASURE`) is each seed's trailing mean over
+`SMOOTHING_WINDOW` cycles, thinned to at most `MAX_CURVE_POINTS` points.
 """
 
 from __future__ import annotations
