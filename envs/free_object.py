@@ -18,6 +18,8 @@ WALL_FACE = 0.145  # inner faces of the walls: the arena is 29 x 29 cm
 POSITION_SCALE = 0.25  # m, the paper's normalisation of the position error in the pose distance
 SUCCESS_POSE_DISTANCE = 0.15  # the paper's Fig. 4 threshold
 START_RANGE = 0.08
+PRONG_TIP_RADIUS = 0.071  # from the object's axis to the centre of a prong's end sphere
+PRONG_RADIUS = 0.019
 PRONGS = prong_names("object")
 PRONG_TIPS = tuple(f"object_tip{i}" for i in range(3))
 WALLS = tuple(f"wall_{side}" for side in ("px", "nx", "py", "ny"))
@@ -27,8 +29,9 @@ def _prong_tips() -> str:
     # Only the outer end of a prong can reach a wall, and a sphere there (invisible, massless) meets
     # a plane in one contact where the capsule needs two.
     return "".join(
-        f'<geom name="{name}" type="sphere" size="0.019" pos="{0.071 * math.cos(2 * math.pi * i / 3):.5f} '
-        f'{0.071 * math.sin(2 * math.pi * i / 3):.5f} 0.019" mass="0" rgba="0 0 0 0"/>'
+        f'<geom name="{name}" type="sphere" size="{PRONG_RADIUS}" '
+        f'pos="{PRONG_TIP_RADIUS * math.cos(2 * math.pi * i / 3):.5f} '
+        f'{PRONG_TIP_RADIUS * math.sin(2 * math.pi * i / 3):.5f} 0.019" mass="0" rgba="0 0 0 0"/>'
         for i, name in enumerate(PRONG_TIPS)
     )
 
@@ -94,6 +97,14 @@ def measures_toward(qpos: jax.Array, goal: jax.Array) -> dict[str, jax.Array]:
         "eval_measure": pose_distance,
         "success": pose_distance < SUCCESS_POSE_DISTANCE,
     }
+
+
+def wall_clearance(pose: jax.Array) -> jax.Array:
+    """The gap (m) between the object lying flat at `pose` (x, y, yaw) and the nearest wall: from
+    the outer end of its nearest prong, 0 where a prong touches a wall."""
+    angles = pose[2] + 2 * math.pi * jnp.arange(3) / 3
+    tips = pose[:2] + PRONG_TIP_RADIUS * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+    return WALL_FACE - PRONG_RADIUS - jnp.max(jnp.abs(tips))
 
 
 def state_features(qpos: jax.Array) -> jax.Array:
