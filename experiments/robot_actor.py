@@ -8,10 +8,12 @@ for the next step's start and streams the numbered transition (`transport.transi
 
 It acts with the newest parameters that have arrived and never waits for the learner once it has
 had one message: if the learner stalls or dies, it goes on with its last policy, keeping its
-transitions in the bounded outbox, and re-sends them when a learner says it lacks them. Before the
-first message it has no policy, and the hand stays held by the safety layer's watchdog. Its first
-transition is numbered after the last one the learner holds, so a restarted actor goes on where
-the learner is. A dropped camera frame is replaced by the last frame that arrived.
+transitions in the bounded outbox, and re-sends them when a learner says it lacks them; those it no
+longer holds (it started after them, or its outbox overflowed) it tells the learner are lost
+(`transport.Lost`), with a warning of its own. Before the first message it has no policy, and the
+hand stays held by the safety layer's watchdog. Its first transition is numbered after the last one
+the learner holds, so a restarted actor goes on where the learner is. A dropped camera frame is
+replaced by the last frame that arrived.
 
 It records its own clock from the first step it acts on (`envs.robot.timing`): each step's start
 and work, as wall time, two floats a step. Their statistics go to `ActorSettings.period_file`
@@ -59,6 +61,12 @@ def blank_observation(image_size: int) -> dict:
     """An observation of nothing: a black frame, zero joints, zero last action."""
     zeros = np.zeros(dclaw.NUM_JOINTS, np.float32)
     return {"pixels": np.zeros((image_size, image_size, 3), np.uint8), "claw_qpos": zeros, "last_action": zeros}
+
+
+def asks_resend(previous: transport.LearnerStatus | None, status: transport.LearnerStatus) -> bool:
+    """Whether `status` asks for the transitions after `status.held` again: it is the first heard, a
+    new learner's (which lost what was queued to the last one), or a new re-send request."""
+    return previous is None or (status.incarnation, status.resends) != (previous.incarnation, previous.resends)
 
 
 def parameter_templates(parts: Parts, agent: sac.SACState) -> dict:
@@ -155,9 +163,19 @@ class Actor:
         if previous is None and not self.outbox.messages:
             self.seq = status.held + 1  # a (re)started actor numbers on from the learner
             self.outbox.rewind(self.seq)
-        elif previous is None or (status.incarnation, status.resends) != (previous.incarnation, previous.resends):
+        elif asks_resend(previous, status):
             logger.info("actor: the learner holds transitions up to %d; re-sending from there", status.held)
-            self.outbox.rewind(status.held + 1)
+            lost = self.outbox.rewind(status.held + 1)
+            if lost is not None:
+                logger.warning(
+                    "actor: transitions %d..%d (%d) are lost: this actor no longer holds them (it started after "
+                    "them, or its outbox of %d dropped %d so far); telling the learner",
+                    lost.first,
+                    lost.last,
+                    lost.count,
+                    self.outbox.size,
+                    self.outbox.dropped,
+                )
         self.outbox.forget_through(status.saved)
 
     def step(self) -> bool:

@@ -10,12 +10,27 @@ accepted transition is followed by K = `updates_per_step` updates of the policy 
 until the replay holds a turn, as in simulation); a turn's H transitions enter the replay when it
 ends, and then n_VICE classifier steps follow.
 
-Transitions are accepted strictly in sequence: one numbered `held + 1` enters, an older one is a
-duplicate and a newer one a gap, both dropped and counted, and a gap asks the actor to re-send
-(`transport.LearnerStatus`). The state, replay and turn in progress included, is checkpointed
-with `r3l_jax.checkpoint` every `checkpoint_every` transitions and on SIGTERM/SIGINT, and a
-learner started on the same run directory resumes from it; the transitions it had held past that
-checkpoint come again from the actor's outbox, so none is lost or counted twice.
+Transitions are accepted strictly in sequence (`Intake`): one numbered `held + 1` enters, an older
+one is a duplicate and a newer one a gap, both dropped and counted, and a gap asks the actor to
+re-send (`transport.LearnerStatus`). The state, replay and turn in progress included, is
+checkpointed with `r3l_jax.checkpoint` every `checkpoint_every` transitions and on SIGTERM/SIGINT,
+and a learner started on the same run directory resumes from it; the transitions it had held past
+that checkpoint come again from the actor's outbox, so none is lost or counted twice.
+
+Some cannot come again. An actor that dies after a checkpoint takes with it the transitions the
+learner had past it; if the learner then dies too before its next checkpoint, the new actor (which
+numbered on from what the learner held then) never had them. And an actor whose bounded outbox
+overflowed has dropped the oldest ones, which a learner away that long may still lack. The actor
+then says which are lost (`transport.Lost`), and the learner stops: one error naming the range,
+exit status 2, its state checkpointed as it holds it, so nothing it took is lost and nothing waits
+for good. It does not skip the range and go on, because its replay takes only whole turns of H
+steps in sequence (`r3l_jax.replay`: a step's next observation is the next slot of its turn's
+segment, filled at slot `seq % H`, and n-step returns, where used, read the slots after it). A range that begins
+or ends inside a turn leaves a hole in that turn: entering the turn would make up transitions
+between observations that do not follow each other, and leaving it out would drop transitions the
+learner took or the actor still holds. The learner started again beside a new actor goes on from
+what it holds: the new actor numbers on from there, as any new actor does, and what the old one
+still held is given up.
 
 On a twin, the task policy is also evaluated in the task's simulator every `eval_every` accepted
 transitions, at 0 and at the end (`make_task_evaluation`: a simulated run's own evaluation), into
@@ -195,6 +210,64 @@ def accept(held: int, seq: int) -> str:
     return "take" if seq == held + 1 else "duplicate" if seq <= held else "gap"
 
 
+def lost_next(held: int, lost: transport.Lost) -> bool:
+    """Whether `lost` names the next transition the learner lacks, `held` + 1, which then can never
+    come. One naming others was said to an earlier learner, one restarted since: it hears of its own."""
+    return lost.first <= held + 1 <= lost.last
+
+
+def lost_error(held: int, lost: transport.Lost) -> str:
+    return (
+        f"transitions {held + 1}..{lost.last} ({lost.last - held}) are lost: the actor no longer holds them "
+        f"(it started after them, or its outbox overflowed), and the replay takes only whole turns in "
+        f"sequence; stopping with transitions 0..{held} checkpointed. To go on from {held + 1}, start the "
+        f"learner again beside a new actor, which numbers on from what the learner holds"
+    )
+
+
+@dataclasses.dataclass
+class Intake:
+    """The learner's end of the sequence protocol, apart from the learning: which arriving message is
+    the next transition, which are dropped and counted, when to ask the actor to re-send, and a loss
+    that ends the run (see the module docstring)."""
+
+    held: int  # the last sequence number taken, -1 for none; its taker sets it
+    saved: int  # the last one in the newest checkpoint
+    incarnation: str = dataclasses.field(default_factory=lambda: uuid.uuid4().hex)
+    resends: int = 0
+    duplicates: int = 0
+    gaps: int = 0
+    waiting: bool = False  # a re-send asked and its first transition not yet come
+
+    @property
+    def status(self) -> transport.LearnerStatus:
+        return transport.LearnerStatus(self.held, self.saved, self.incarnation, self.resends)
+
+    def sort(self, message: dict) -> str:
+        """What to do with `message`: "take" it (the next transition), "drop" it, or "ask" (publish
+        the status: a re-send request). Raises LearnerError for the actor's word that the next
+        transition is lost."""
+        if "lost" in message:
+            lost = transport.Lost(**message["lost"])
+            if lost_next(self.held, lost):
+                raise LearnerError(lost_error(self.held, lost))
+            return "drop"
+        seq = int(message["seq"])
+        verdict = accept(self.held, seq)
+        if verdict == "take":
+            self.waiting = False
+            return "take"
+        if verdict == "duplicate":
+            self.duplicates += 1
+            return "drop"
+        self.gaps += 1
+        if self.waiting:  # one re-send request per gap, however many follow it in flight
+            return "drop"
+        self.resends, self.waiting = self.resends + 1, True
+        logger.info("learner: transition %d after %d; asking for a re-send", seq, self.held)
+        return "ask"
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Programs:
     """The learner's jitted steps over a `LearnerState`."""
@@ -335,9 +408,7 @@ class Learner:
         self.programs = make_programs(parts)
         self.state = initial_state(parts, run_dir)
         self.goals = it.classifier_goals(parts.config.iteration, parts.networks, goals, self.state.train.vae)
-        self.held = self.saved = int(self.state.held)
-        self.incarnation = uuid.uuid4().hex
-        self.resends, self.duplicates, self.gaps, self.waiting = 0, 0, 0, False
+        self.intake = Intake(held=int(self.state.held), saved=int(self.state.held))
         self.last_publish = -np.inf
         self.metrics: dict = {}
         self.evaluation, self.log = None, None
@@ -346,31 +417,28 @@ class Learner:
             # Cut back to the checkpoint resumed from (emptied for a fresh start), as a resumed
             # simulated run's is: the evaluations after it come again.
             self.log = sim_train.metrics_writer(run_dir, resume=True, restored=checkpoint.latest_step(run_dir))
-            if self.held == -1:
+            if self.intake.held == -1:
                 self.evaluate(0)
 
-    @property
-    def status(self) -> transport.LearnerStatus:
-        return transport.LearnerStatus(self.held, self.saved, self.incarnation, self.resends)
-
     def publish(self) -> None:
-        self.link.publish(self.status, policy_parameters(self.state, self.parts.roles))
+        self.link.publish(self.intake.status, policy_parameters(self.state, self.parts.roles))
         self.last_publish = time.monotonic()
 
     def save(self) -> None:
-        if self.held == self.saved:
+        intake = self.intake
+        if intake.held == intake.saved:
             return
         checkpoint.save(
             self.run_dir,
-            self.held + 1,
+            intake.held + 1,
             self.state,
             run_config_dict(self.parts.config),
             keep=self.settings.keep_checkpoints,
         )
-        self.saved = self.held
+        intake.saved = intake.held
         shown = {name: round(float(value), 4) for name, value in self.metrics.items()}
         grad_steps = counters.to_int(self.state.train.grad_steps)
-        logger.info("learner: checkpoint at %d transitions, %d gradient steps; %s", self.held + 1, grad_steps, shown)
+        logger.info("learner: checkpoint at %d transitions, %d gradient steps; %s", intake.held + 1, grad_steps, shown)
 
     def evaluate(self, transitions: int) -> None:
         """The task policy's evaluation in the simulator, logged at step `transitions`."""
@@ -387,7 +455,7 @@ class Learner:
         H, name = c.turn_length, acting_policy(self.parts, seq)
         p = self.programs
         self.state = p.record(self.state, message["obs"], message["action"], np.int32(seq), np.int32(seq % H))
-        self.held = seq
+        self.intake.held = seq
         if int(it.replay_of(self.state.train, name).num_segments) > 0:
             self.state, metrics = p.update[name](self.state)
             prefix = policies.METRICS_PREFIXES[name]
@@ -398,7 +466,7 @@ class Learner:
                 for _ in range(c.vice_steps):
                     self.state, vice_metrics = p.classifiers(self.state, self.goals)
                     self.metrics.update(vice_metrics)
-        transitions, eval_every = self.held + 1, self.settings.eval_every
+        transitions, eval_every = seq + 1, self.settings.eval_every
         # Logged before a checkpoint at the same count: a resume from it finds its evaluation there.
         if eval_every is not None and evaluation_due(transitions, eval_every, self.parts.config.env_steps):
             self.evaluate(transitions)
@@ -407,38 +475,34 @@ class Learner:
 
     def step(self, until: int, timeout_ms: int = 50, limit: int = 64) -> None:
         """Handle what arrives within `timeout_ms`, taking transitions up to number `until` - 1
-        (later ones come again from the actor's outbox, to a learner that goes on)."""
+        (later ones come again from the actor's outbox, to a learner that goes on). Raises
+        LearnerError when the actor says the next transition is lost."""
         for message in self.link.receive(timeout_ms, limit):
-            if self.held + 1 >= until:
+            if self.intake.held + 1 >= until:
                 break
-            verdict = accept(self.held, int(message["seq"]))
+            verdict = self.intake.sort(message)
             if verdict == "take":
                 self.take(message)
-                self.waiting = False
-            elif verdict == "duplicate":
-                self.duplicates += 1
-            else:
-                self.gaps += 1
-                if not self.waiting:  # one re-send request per gap, however many follow it in flight
-                    self.resends, self.waiting = self.resends + 1, True
-                    logger.info("learner: transition %d after %d; asking for a re-send", int(message["seq"]), self.held)
-                    self.publish()
+            elif verdict == "ask":
+                self.publish()
         if time.monotonic() - self.last_publish >= self.settings.publish_every:
             self.publish()
 
 
 def run_learner(learner: Learner, env_steps: int, stop) -> None:
-    """Learn until `env_steps` transitions are held or `stop()`; a checkpoint is written either way."""
+    """Learn until `env_steps` transitions are held or `stop()`; a checkpoint is written either way,
+    also when a lost transition ends the run with LearnerError."""
+    intake = learner.intake
     try:
-        while learner.held + 1 < env_steps and not stop():
+        while intake.held + 1 < env_steps and not stop():
             learner.step(until=env_steps)
     finally:
         learner.save()
         learner.close()
         logger.info(
             "learner: holds transitions 0..%d (%d duplicates and %d out of order dropped, %d re-sends asked)",
-            learner.held,
-            learner.duplicates,
-            learner.gaps,
-            learner.resends,
+            intake.held,
+            intake.duplicates,
+            intake.gaps,
+            intake.resends,
         )

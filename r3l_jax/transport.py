@@ -11,7 +11,10 @@ die and start again first: ZeroMQ reconnects by itself.
 Delivery is not acknowledged by ZeroMQ, and the messages queued to a learner that dies are lost
 with it. So transitions carry sequence numbers, the learner accepts only the next one it lacks,
 and the actor keeps a bounded `Outbox` that it re-sends from when the learner says it is missing
-some (`LearnerStatus`). Messages are msgpack (`flax.serialization`) of nested dicts of arrays.
+some (`LearnerStatus`). Asked for transitions older than any it still holds (an actor started after
+them, or an outbox that overflowed), the outbox says which are gone (`Lost`, ahead of what it
+re-sends), so that a learner waiting for them hears it rather than waiting for good. Messages are
+msgpack (`flax.serialization`) of nested dicts of arrays.
 """
 
 from __future__ import annotations
@@ -45,12 +48,30 @@ def transition_message(seq: int, obs: dict, action: np.ndarray, next_obs: dict) 
 
 
 @dataclasses.dataclass(frozen=True)
+class Lost:
+    """What the actor says, on the transitions' channel, when asked to re-send from `first` and its
+    oldest transition is `last` + 1: transitions `first`..`last` exist nowhere any more."""
+
+    first: int
+    last: int
+
+    @property
+    def count(self) -> int:
+        return self.last - self.first + 1
+
+
+def lost_message(lost: Lost) -> bytes:
+    """A `Lost` as it travels: keyed "lost", where a transition's message has "seq"."""
+    return encode({"lost": dataclasses.asdict(lost)})
+
+
+@dataclasses.dataclass(frozen=True)
 class LearnerStatus:
     """What the learner says with every parameter message. `held`: the last sequence number it holds
     (-1: none); `saved`: the last one in its newest checkpoint, which a restarted learner goes back
     to, so the actor may forget the transitions up to it; `incarnation`: one per learner process
     start; `resends`: how many times this learner found a gap. A new incarnation or a new resend
-    request makes the actor re-send from `held + 1`."""
+    request makes the actor re-send from `held + 1`, or say which of those are `Lost`."""
 
     held: int
     saved: int
@@ -62,7 +83,7 @@ class Outbox:
     """The actor's transitions the learner may still lack, oldest first, at most `size` of them.
 
     Entries up to the learner's last checkpoint are forgotten; past `size` the oldest are dropped
-    (and counted in `dropped`): a learner away that long loses them.
+    (and counted in `dropped`): a learner away that long loses them, and is told so (`rewind`).
     """
 
     def __init__(self, size: int):
@@ -70,6 +91,9 @@ class Outbox:
             raise ValueError(f"outbox size must be >= 1, got {size}")
         self.messages: collections.deque[tuple[int, bytes]] = collections.deque()
         self.size, self.next_to_send, self.dropped = size, 0, 0
+        # The number after the last entry added: the oldest an emptied outbox can still send.
+        self.end = 0
+        self.lost: Lost | None = None  # to be said ahead of the next entry sent
 
     def add(self, seq: int, message: bytes) -> None:
         if self.messages and seq != self.messages[-1][0] + 1:
@@ -77,6 +101,7 @@ class Outbox:
         if not self.messages:
             self.next_to_send = max(self.next_to_send, seq)
         self.messages.append((seq, message))
+        self.end = seq + 1
         if len(self.messages) > self.size:
             self.messages.popleft()
             self.dropped += 1
@@ -85,12 +110,23 @@ class Outbox:
         while self.messages and self.messages[0][0] <= seq:
             self.messages.popleft()
 
-    def rewind(self, seq: int) -> None:
-        """Send again from `seq` on (or from the oldest entry kept, if that was dropped)."""
+    def rewind(self, seq: int) -> Lost | None:
+        """Send again from `seq` on. What of that it no longer holds (dropped, or never added: an
+        outbox started later) is returned as `Lost`, which the next `flush` says first; the entries
+        go on from the oldest kept."""
+        oldest = self.messages[0][0] if self.messages else self.end
         self.next_to_send = seq
+        # A later rewind replaces an unsaid loss: it answers a newer request.
+        self.lost = Lost(seq, oldest - 1) if seq < oldest else None
+        return self.lost
 
     def flush(self, send) -> int:
-        """`send(bytes) -> bool` every unsent entry in order, until one is refused; how many went."""
+        """`send(bytes) -> bool` a pending `Lost`, then every unsent entry in order, until one is
+        refused; how many entries went."""
+        if self.lost is not None:
+            if not send(lost_message(self.lost)):
+                return 0
+            self.lost = None
         sent = 0
         first = self.messages[0][0] if self.messages else self.next_to_send
         self.next_to_send = max(self.next_to_send, first)

@@ -1,7 +1,9 @@
-"""The actor/learner split on the twin: the outbox and sequence rules, an actor process killed and
-replaced under a running learner and then the learner process killed and restarted under the new
-actor (each actor recording its control period), the learner's evaluation in the simulator beside a
-simulated run's, and the CLI's refusals of bad input."""
+"""The actor/learner split on the twin: the outbox and sequence rules, transitions lost for good
+(after an actor and then the learner died, or an outbox overflowed) ending the learner with an error
+that names them, an actor process killed and replaced under a running learner and then the learner
+process killed and restarted under the new actor (each actor recording its control period), the
+learner's evaluation in the simulator beside a simulated run's, and the CLI's refusals of bad
+input."""
 
 import json
 import os
@@ -23,7 +25,9 @@ from envs import goals as goal_data
 from experiments import compare_runs, robot
 from experiments import train as sim_train
 from experiments.profiles import make_run_config
+from experiments.robot_actor import asks_resend
 from experiments.robot_learner import (
+    Intake,
     Learner,
     LearnerError,
     LearnerSettings,
@@ -87,6 +91,160 @@ def test_transitions_arrive_in_order_and_the_newest_parameters_come_back(tmp_pat
 
 def test_the_learner_takes_only_the_next_sequence_number():
     assert [accept(4, seq) for seq in (5, 4, 0, 6)] == ["take", "duplicate", "duplicate", "gap"]
+
+
+def _sent(outbox: transport.Outbox, send=lambda message: True) -> list:
+    """What a flush sends, decoded: a transition as its number, a `Lost` as itself."""
+    sent = []
+
+    def record(message: bytes) -> bool:
+        if not send(message):
+            return False
+        decoded = transport.decode(message)
+        sent.append(transport.Lost(**decoded["lost"]) if "lost" in decoded else decoded["seq"])
+        return True
+
+    outbox.flush(record)
+    return sent
+
+
+def _tiny(seq: int) -> bytes:
+    obs = {"x": np.zeros(1, np.float32)}
+    return transport.transition_message(seq, obs, np.zeros(9, np.float32), obs)
+
+
+def test_an_outbox_asked_for_what_it_no_longer_holds_says_which_are_lost():
+    # A new actor, numbered on from 30, asked for 25 by a learner restarted from its checkpoint.
+    outbox = transport.Outbox(size=100)
+    assert outbox.rewind(30) is None  # where it starts numbering: it has lost nothing
+    for seq in range(30, 33):
+        outbox.add(seq, _tiny(seq))
+    assert _sent(outbox) == [30, 31, 32]
+    assert outbox.rewind(25) == transport.Lost(25, 29) and outbox.rewind(25).count == 5
+    assert _sent(outbox, send=lambda message: False) == []  # refused: it is said at the next flush
+    assert _sent(outbox) == [transport.Lost(25, 29), 30, 31, 32]
+    assert _sent(outbox) == []  # said once
+    assert outbox.rewind(31) is None and _sent(outbox) == [31, 32]
+    # An outbox of 4 that overflowed, and one emptied by the learner's checkpoints.
+    outbox = transport.Outbox(size=4)
+    for seq in range(8):
+        outbox.add(seq, _tiny(seq))
+    assert outbox.dropped == 4 and outbox.rewind(2) == transport.Lost(2, 3)
+    assert outbox.rewind(4) is None and _sent(outbox) == [4, 5, 6, 7]  # a newer request replaces it
+    outbox.forget_through(7)
+    assert outbox.rewind(6) == transport.Lost(6, 7) and outbox.rewind(8) is None
+
+
+def test_the_learner_sorts_transitions_and_stops_on_the_next_one_lost():
+    intake = Intake(held=24, saved=24)
+    verdicts = [intake.sort({"seq": seq}) for seq in (24, 27, 28)]
+    assert verdicts == ["drop", "ask", "drop"] and (intake.duplicates, intake.gaps, intake.resends) == (1, 2, 1)
+    assert intake.sort({"seq": 25}) == "take" and not intake.waiting
+    intake.held = 25  # as its taker sets it
+    # Said to other learners: one that held 30 (this one, further back, hears of its own), one that held 11.
+    for said in (transport.Lost(31, 40), transport.Lost(12, 20)):
+        assert intake.sort(transport.decode(transport.lost_message(said))) == "drop"
+    with pytest.raises(LearnerError, match=r"transitions 26\.\.29 \(4\) are lost.*0\.\.25 checkpointed"):
+        intake.sort(transport.decode(transport.lost_message(transport.Lost(26, 29))))
+
+
+def _exchange(
+    intake: Intake,
+    taken: list[int],
+    links: tuple[transport.LearnerLink, transport.ActorLink],
+    outbox: transport.Outbox,
+    heard: transport.LearnerStatus | None,
+    until,
+    seconds: float = 20,
+) -> transport.LearnerStatus | None:
+    """The protocol of `Learner.step` and `Actor.receive`/`step`, without the learning or the acting,
+    over real links in this one process, until `until(heard)`: the learner publishes its status and
+    sorts what arrives (a transition taken is appended to `taken`); the actor re-sends when asked,
+    forgets what is saved and flushes its outbox. Fails after `seconds` (a stall); returns the last
+    status the actor heard."""
+    learner_link, actor_link = links
+    deadline = time.monotonic() + seconds
+    while not until(heard):
+        assert time.monotonic() < deadline, f"stalled: held {intake.held}, {intake.gaps} gaps"
+        learner_link.publish(intake.status, {})
+        message = actor_link.latest()
+        if message is not None:
+            previous, heard = heard, message[0]
+            if asks_resend(previous, heard):
+                outbox.rewind(heard.held + 1)
+            outbox.forget_through(heard.saved)
+        outbox.flush(actor_link.send)
+        for arrived in learner_link.receive(timeout_ms=20, limit=64):
+            verdict = intake.sort(arrived)
+            if verdict == "take":
+                taken.append(int(arrived["seq"]))
+                intake.held = taken[-1]
+            elif verdict == "ask":
+                learner_link.publish(intake.status, {})
+    return heard
+
+
+def _links(path: Path, name: str) -> tuple[transport.LearnerLink, transport.ActorLink]:
+    ends = (f"ipc://{path}/{name}_transitions", f"ipc://{path}/{name}_params")
+    return transport.LearnerLink(*ends), transport.ActorLink(*ends)
+
+
+def _close(links: tuple) -> None:
+    for link in reversed(links):
+        link.close()
+
+
+def test_after_an_actor_and_then_the_learner_died_the_lost_transitions_stop_the_learner(tmp_path):
+    """The learner checkpointed at 25 and took 25..29 from an actor that then died; the new actor
+    numbered on from 30, and the learner died before its next checkpoint. Started again from its
+    checkpoint, it asks for 25, hears that 25..29 are lost and stops, holding 0..24 as it did; started
+    again beside a new actor it goes on from 25, taking each transition once."""
+    outbox = transport.Outbox(size=100)
+    for seq in range(30, 40):
+        outbox.add(seq, _tiny(seq))
+    # What the new actor heard from the learner that died.
+    heard = transport.LearnerStatus(held=29, saved=24, incarnation="dead", resends=0)
+    intake, taken = Intake(held=24, saved=24), list(range(25))  # the restarted learner, as checkpointed
+    links = _links(tmp_path, "restarted")
+    try:
+        with pytest.raises(LearnerError, match=r"transitions 25\.\.29 \(5\) are lost") as stopped:
+            _exchange(intake, taken, links, outbox, heard, until=lambda heard: False)
+    finally:
+        _close(links)
+    assert "0..24 checkpointed" in str(stopped.value)
+    assert taken == list(range(25)) and intake.held == 24 and intake.duplicates == 0
+
+    # The learner again, beside a new actor: it numbers on from what the learner holds.
+    intake, outbox, links = Intake(held=24, saved=24), transport.Outbox(size=100), _links(tmp_path, "again")
+    try:
+        heard = _exchange(intake, taken, links, outbox, None, until=lambda heard: heard is not None)
+        assert heard.held == 24
+        for seq in range(heard.held + 1, 35):
+            outbox.add(seq, _tiny(seq))
+        _exchange(intake, taken, links, outbox, heard, until=lambda heard: intake.held == 34)
+    finally:
+        _close(links)
+    assert taken == list(range(35)) and intake.duplicates == 0
+
+
+def test_an_outbox_overflowed_past_what_the_learner_lacks_stops_the_learner(tmp_path):
+    """The learner took 0..9 and was then out of reach while the actor made 10..29 into an outbox of
+    10: back, it finds a gap, asks for 10 and hears that 10..19 are lost; it stops holding 0..9."""
+    outbox, intake, taken = transport.Outbox(size=10), Intake(held=-1, saved=-1), []
+    links = _links(tmp_path, "link")
+    try:
+        for seq in range(10):
+            outbox.add(seq, _tiny(seq))
+        # Until the actor has heard that 0..9 are held, as an actor has heard a learner before it acts.
+        heard = _exchange(intake, taken, links, outbox, None, until=lambda heard: heard is not None and heard.held == 9)
+        for seq in range(10, 30):  # nothing sent: no learner in reach
+            outbox.add(seq, _tiny(seq))
+        assert outbox.dropped == 20 and outbox.next_to_send == 10
+        with pytest.raises(LearnerError, match=r"transitions 10\.\.19 \(10\) are lost.*0\.\.9 checkpointed"):
+            _exchange(intake, taken, links, outbox, heard, until=lambda heard: False)
+    finally:
+        _close(links)
+    assert taken == list(range(10)) and intake.resends == 1 and intake.gaps >= 1
 
 
 def _goal_folder(path: Path) -> Path:
