@@ -23,7 +23,8 @@ Profiles:
   goal at 90 K env steps).
   Budgets: the valve's 150 K env steps per seed are where R3L meets the valve claim (within 15
   degrees from at least 7 of the 8 starts, on average over seeds) at each of its last three
-  evaluations, in the same results.
+  evaluations, in the same results, and again at seeds 100-102 and 300-302
+  (`experiments/results/valve_seeds_100_102_cpu_2core/`, `experiments/results/valve_seeds_300_302_cpu_2core/`).
   The beads' VAE trains at Adam 1e-3 instead of the authors' 1e-4: in its 2,000 steps the slower
   rate leaves the beads' offsets weakly in the latent (held-out linear R^2 0.48-0.62, against
   0.94-0.95 from the pixels), 1e-3 holds them better (linear 0.59-0.79, nearest-neighbour
