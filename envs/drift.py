@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from envs import dclaw, free_object
+from envs import free_object
+from envs.env import reset_fingers
 
 NEAR_CENTRE = 0.03  # m
-AT_WALL = 0.005  # m, a prong's gap to a wall
 COLUMNS = (
     "evaluation measure",
     "success",
@@ -40,11 +40,10 @@ def step_measures(task: str, metrics: dict) -> dict[str, jax.Array]:
     """What one step counts, from the env's metrics (one env's)."""
     measures = {"evaluation measure": metrics["eval_measure"], "success": metrics["success"].astype(jnp.float32)}
     if task == "free_object":
-        pose = metrics["object_pose"]
-        distance = jnp.linalg.norm(pose[:2])
-        measures["distance from centre (m)"] = distance
-        measures["within 3 cm of centre"] = (distance < NEAR_CENTRE).astype(jnp.float32)
-        measures["at a wall"] = (free_object.wall_clearance(pose) < AT_WALL).astype(jnp.float32)
+        where = free_object.diagnostics(metrics)  # the goal lies at the arena's centre
+        measures["distance from centre (m)"] = where["goal_distance"]
+        measures["within 3 cm of centre"] = (where["goal_distance"] < NEAR_CENTRE).astype(jnp.float32)
+        measures["at a wall"] = where["at_wall"]
     return measures
 
 
@@ -57,12 +56,8 @@ def make_window(env: envs.Env, window: int, turn_length: int, finger_reset: int)
         states = jax.vmap(env.step)(states, actions)
         return states, jax.vmap(lambda m: step_measures(env.task.name, m))(states.metrics)
 
-    def reset_fingers(states):
-        reset_action = jnp.broadcast_to(jnp.asarray(dclaw.RESET_ACTION), states.obs["last_action"].shape)
-        return jax.lax.fori_loop(0, finger_reset, lambda _, s: jax.vmap(env.step)(s, reset_action), states)
-
     def turn(states, key):
-        return jax.lax.scan(step, reset_fingers(states), jax.random.split(key, turn_length))
+        return jax.lax.scan(step, reset_fingers(env, states, finger_reset), jax.random.split(key, turn_length))
 
     def run(states, key):
         states, measures = jax.lax.scan(turn, states, jax.random.split(key, window // turn_length))

@@ -203,3 +203,11 @@ class Env:
     @property
     def state_obs_size(self) -> int:
         return jax.eval_shape(self.reset, jax.random.key(0)).metrics["state_obs"].shape[0]
+
+
+def reset_fingers(env: Env, states: State, steps: int) -> State:
+    """`steps` control steps commanding the claw's reset pose to a batch of envs (leading axis);
+    the object is left where it is, as the authors' reset-free envs did at every handover."""
+    reset_action = jnp.broadcast_to(jnp.asarray(dclaw.RESET_ACTION), states.obs["last_action"].shape)
+    step = jax.vmap(env.step)
+    return jax.lax.fori_loop(0, steps, lambda _, s: step(s, reset_action), states)

@@ -20,6 +20,7 @@ SUCCESS_POSE_DISTANCE = 0.15  # the paper's Fig. 4 threshold
 START_RANGE = 0.08
 PRONG_TIP_RADIUS = 0.071  # from the object's axis to the centre of a prong's end sphere
 PRONG_RADIUS = 0.019
+AT_WALL = 0.005  # m: a prong this close to a wall counts as touching it
 PRONGS = prong_names("object")
 PRONG_TIPS = tuple(f"object_tip{i}" for i in range(3))
 WALLS = tuple(f"wall_{side}" for side in ("px", "nx", "py", "ny"))
@@ -107,6 +108,17 @@ def wall_clearance(pose: jax.Array) -> jax.Array:
     return WALL_FACE - PRONG_RADIUS - jnp.max(jnp.abs(tips))
 
 
+def diagnostics(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Where the object is: its distance (m) and yaw error (rad) from the goal, and whether a prong
+    touches a wall (a reset-free run's object spends most steps there under random actions)."""
+    pose = metrics["object_pose"]
+    return {
+        "goal_distance": jnp.linalg.norm(pose[:2] - GOAL[:2]),
+        "yaw_error": angle_distance(pose[2], GOAL[2]),
+        "at_wall": (wall_clearance(pose) < AT_WALL).astype(jnp.float32),
+    }
+
+
 def state_features(qpos: jax.Array) -> jax.Array:
     yaw = yaw_of(qpos[3:7])
     return jnp.stack([qpos[0], qpos[1], jnp.cos(yaw), jnp.sin(yaw)])
@@ -154,4 +166,5 @@ TASK = Task(
     measures_toward=measures_toward,
     state_features=state_features,
     sample_start=sample_start,
+    diagnostics=diagnostics,
 )

@@ -13,6 +13,10 @@ from envs.render import Camera
 from envs.scene import SceneSpec
 
 
+def no_diagnostics(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    return {}
+
+
 @dataclasses.dataclass(frozen=True)
 class Task:
     """A D'Claw task, as pure functions of its low-dimensional object state.
@@ -22,7 +26,8 @@ class Task:
     true reward, the evaluation measure and success toward any goal object state, and the object
     pose; `measures(object_qpos)` is that at the task's goal, and goes to `metrics`, never into a
     pixel policy's observation. `reset_goals` are the reset-controller baseline's reset states, one
-    per row (paper, App. C; facts section 4.8).
+    per row (paper, App. C; facts section 4.8). `diagnostics(metrics)` reads one env's `metrics` and
+    returns scalars a training run logs per policy to show where the object is (none by default).
     """
 
     name: str
@@ -36,6 +41,7 @@ class Task:
     measures_toward: Callable[[jax.Array, jax.Array], dict[str, jax.Array]]
     state_features: Callable[[jax.Array], jax.Array]
     sample_start: Callable[[jax.Array], jax.Array]
+    diagnostics: Callable[[dict[str, jax.Array]], dict[str, jax.Array]] = no_diagnostics
 
     @property
     def object_state_size(self) -> int:

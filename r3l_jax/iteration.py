@@ -53,10 +53,16 @@ from flax import struct
 from jax.sharding import Mesh
 
 import envs
-from envs import dclaw
+from envs.env import reset_fingers
 from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
-from r3l_jax.config import Config, ObsSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
+from r3l_jax.config import (
+    Config,
+    latent_obs_spec,
+    pixel_obs_spec,
+    state_obs_spec,
+    without_proprioception,
+)
 from r3l_jax.policies import PolicySpec, policy_specs
 from r3l_jax.replay import Replay, ReplayState, make_replay
 
@@ -90,6 +96,10 @@ class IterationConfig:
     # reads them beside the pixels). Beyond the paper: with 'latent' no update runs a convolution,
     # and the replay keeps no pixels. A method with no VAE has no latent and reads pixels.
     reward_obs: Literal["pixels", "latent"] = "pixels"
+    # Whether RND's networks read the claw's joint angles and last action beside the image (or its
+    # latent), as the authors' did. Off, the claw's own pose earns no novelty, only what the camera
+    # sees does: beyond the paper, for methods that observe pixels.
+    rnd_reads_proprioception: bool = True
     # c_ext and c_RND of (the task policy, the second policy): the authors' ext_reward_coeffs and
     # rnd_int_rew_coeffs, all 1. A term the method does not give a policy stays off at any weight.
     extrinsic_weights: tuple[float, float] = (1.0, 1.0)
@@ -131,6 +141,11 @@ class IterationConfig:
         ):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
+        if not self.rnd_reads_proprioception and self.method_spec.uses_rnd and self.method_spec.observation != "pixels":
+            raise ValueError(
+                f"rnd_reads_proprioception=False needs a method that observes pixels; {self.method} observes "
+                "one state vector, which RND reads whole"
+            )
         for name in ("extrinsic_weights", "rnd_weights"):
             weights = getattr(self, name)
             if len(weights) != 2 or not all(np.isfinite(w) for w in weights):
@@ -169,9 +184,9 @@ def learner_config(config: IterationConfig, state_dim: int) -> Config:
     obs = pixel_obs_spec(config.image_size) if method.observation == "pixels" else state_obs_spec(state_dim)
     latent = latent_obs_spec(learner.vae.latent_dim)
     sac_obs = latent if method.encoder == "vae" else None
-    rnd_obs, vice_obs = (
-        (latent, ObsSpec(None, (0, 0, 0), latent.vector_dims[:1])) if config.rewards_read_latent else (None, None)
-    )
+    rnd_obs, vice_obs = (latent, without_proprioception(latent)) if config.rewards_read_latent else (None, None)
+    if not config.rnd_reads_proprioception:
+        rnd_obs = without_proprioception(rnd_obs or obs)
     return dataclasses.replace(
         learner,
         obs=obs,
@@ -406,15 +421,9 @@ def env_step(parts: Parts, run: RunState, name: str) -> tuple[RunState, dict]:
         f"train/{k}": jnp.mean(next_env.metrics[k].astype(jnp.float32))
         for k in ("eval_measure", "success", "true_reward", "physics_diverged", "nan_action")
     }
+    diagnostics = jax.vmap(parts.env.task.diagnostics)(next_env.metrics)
+    measures |= {f"train/{k}": jnp.mean(v) for k, v in diagnostics.items()}
     return RunState(train, next_env, segment, run.turn_step + 1), {**metrics, **measures}
-
-
-def reset_fingers(parts: Parts, env_state: envs.State) -> envs.State:
-    """`handover_finger_reset` steps commanding the claw's reset pose; the object stays where it is."""
-    env, config = parts.env, parts.config
-    reset_action = jnp.broadcast_to(jnp.asarray(dclaw.RESET_ACTION), (config.num_envs, env.action_size))
-    step = jax.vmap(env.step)
-    return jax.lax.fori_loop(0, config.handover_finger_reset, lambda _, s: step(s, reset_action), env_state)
 
 
 def begin_turn(parts: Parts, run: RunState, name: str) -> RunState:
@@ -422,7 +431,9 @@ def begin_turn(parts: Parts, run: RunState, name: str) -> RunState:
     the task's starts; a reset-free one's claw moves to its reset pose with `handover_finger_reset`."""
     config, env = parts.config, parts.env
     if config.method_spec.resets != "episodic":
-        return run.replace(env=reset_fingers(parts, run.env)) if config.handover_finger_reset else run
+        if config.handover_finger_reset:
+            return run.replace(env=reset_fingers(env, run.env, config.handover_finger_reset))
+        return run
     if name != "forward":
         return run
     E = config.num_envs
