@@ -58,3 +58,14 @@ def test_windows_that_do_not_divide_the_steps_or_hold_whole_turns_are_refused(ar
         drift.parse_args(argv)
     assert exit_info.value.code == 2
     assert "must be a multiple of" in capsys.readouterr().err
+
+
+def test_the_diagnostics_say_how_far_the_object_is_from_the_goal_and_whether_a_prong_touches_a_wall():
+    reach = free_object.PRONG_TIP_RADIUS + free_object.PRONG_RADIUS
+    at_goal = free_object.diagnostics({"object_pose": np.asarray(free_object.GOAL)})
+    assert {k: float(v) for k, v in at_goal.items()} == {"goal_distance": 0.0, "yaw_error": 0.0, "at_wall": 0.0}
+    # Against the +x wall with a prong along +x: a quarter turn from the goal's yaw.
+    at_wall = free_object.diagnostics({"object_pose": np.array([free_object.WALL_FACE - reach, 0.0, 0.0])})
+    assert float(at_wall["goal_distance"]) == pytest.approx(free_object.WALL_FACE - reach)
+    assert float(at_wall["yaw_error"]) == pytest.approx(math.pi / 2)
+    assert float(at_wall["at_wall"]) == 1.0
