@@ -15,7 +15,6 @@ it and the share with a prong within 5 mm of a wall.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import jax.numpy as jnp
 import envs
 from envs import free_object
 from envs.env import reset_fingers
+from envs.report import report
 
 NEAR_CENTRE = 0.03  # m
 COLUMNS = (
@@ -82,12 +82,8 @@ def drift(
     return rows
 
 
-def table(rows: list[dict]) -> str:
-    names = list(rows[0])
-    lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
-    for row in rows:
-        lines.append("| " + " | ".join(f"{row[n]:,}" if n == "env steps" else f"{row[n]:.3f}" for n in names) + " |")
-    return "\n".join(lines)
+def cell(name: str, value) -> str:
+    return f"{value:,}" if name == "env steps" else f"{value:.3f}"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -115,10 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     rows = drift(args.task, args.envs, args.steps, args.window, args.seed, args.turn_length, args.finger_reset)
     reset = f", {args.finger_reset} steps of finger reset every {args.turn_length}" if args.finger_reset else ""
-    print(f"{args.task}: {args.envs} envs, uniform random actions from the training start, reset-free{reset}")
-    print(table(rows))
-    if args.out:
-        args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "rows": rows}, indent=1))
+    title = f"{args.task}: {args.envs} envs, uniform random actions from the training start, reset-free{reset}"
+    report(title, rows, cell, args)
 
 
 if __name__ == "__main__":

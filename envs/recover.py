@@ -16,7 +16,6 @@ random actions reach) and for the best sequence of the whole search.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 
 import envs
 from envs import free_object
+from envs.report import report
 
 GAP = 0.001  # m between the object's nearest prong end and each wall it lies against
 # (yaw, x side, y side): against one wall or two (a corner); the first is the goal's yaw in the corner
@@ -98,13 +98,8 @@ def search(rollout, start: np.ndarray, args: argparse.Namespace, rng: np.random.
     }
 
 
-def table(rows: list[dict]) -> str:
-    names = list(rows[0])
-    lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
-    for row in rows:
-        cells = [str(row[n]) if n == "start" else f"{row[n]:.3f}" for n in names]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+def cell(name: str, value) -> str:
+    return str(value) if name == "start" else f"{value:.3f}"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -132,10 +127,8 @@ def main(argv: list[str] | None = None) -> None:
     rollout = make_rollout(env, args.steps)
     rng = np.random.default_rng(args.seed)
     rows = [search(rollout, against_walls(*start), args, rng) for start in STARTS]
-    print(f"free_object: the cross-entropy method over {args.steps}-step action sequences, {args.population} a draw")
-    print(table(rows))
-    if args.out:
-        args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "rows": rows}, indent=1))
+    title = f"free_object: the cross-entropy method over {args.steps}-step action sequences, {args.population} a draw"
+    report(title, rows, cell, args)
 
 
 if __name__ == "__main__":
