@@ -80,7 +80,6 @@ ADDED_FIELDS = {
     "iteration.handover_finger_reset": 0,
     "iteration.learner.vice.obs": None,
     "iteration.learner.extrinsic_reward_centering": False,
-    "iteration.rnd_reads_proprioception": True,
 }
 # Config keys of settings removed because no code read them: a run directory written with one
 # resumes whatever it held, since it changed no number.

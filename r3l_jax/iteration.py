@@ -96,10 +96,6 @@ class IterationConfig:
     # reads them beside the pixels). Beyond the paper: with 'latent' no update runs a convolution,
     # and the replay keeps no pixels. A method with no VAE has no latent and reads pixels.
     reward_obs: Literal["pixels", "latent"] = "pixels"
-    # Whether RND's networks read the claw's joint angles and last action beside the image (or its
-    # latent), as the authors' did. Off, the claw's own pose earns no novelty, only what the camera
-    # sees does: beyond the paper, for methods that observe pixels.
-    rnd_reads_proprioception: bool = True
     # c_ext and c_RND of (the task policy, the second policy): the authors' ext_reward_coeffs and
     # rnd_int_rew_coeffs, all 1. A term the method does not give a policy stays off at any weight.
     extrinsic_weights: tuple[float, float] = (1.0, 1.0)
@@ -141,11 +137,6 @@ class IterationConfig:
         ):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
-        if not self.rnd_reads_proprioception and self.method_spec.uses_rnd and self.method_spec.observation != "pixels":
-            raise ValueError(
-                f"rnd_reads_proprioception=False needs a method that observes pixels; {self.method} observes "
-                "one state vector, which RND reads whole"
-            )
         for name in ("extrinsic_weights", "rnd_weights"):
             weights = getattr(self, name)
             if len(weights) != 2 or not all(np.isfinite(w) for w in weights):
@@ -185,8 +176,6 @@ def learner_config(config: IterationConfig, state_dim: int) -> Config:
     latent = latent_obs_spec(learner.vae.latent_dim)
     sac_obs = latent if method.encoder == "vae" else None
     rnd_obs, vice_obs = (latent, without_proprioception(latent)) if config.rewards_read_latent else (None, None)
-    if not config.rnd_reads_proprioception:
-        rnd_obs = without_proprioception(rnd_obs or obs)
     return dataclasses.replace(
         learner,
         obs=obs,

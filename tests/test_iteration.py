@@ -14,9 +14,9 @@ import pytest
 import envs
 from envs import dclaw
 from envs import goals as goal_data
-from r3l_jax import counters, methods, rnd, vae
+from r3l_jax import counters, methods, vae
 from r3l_jax import iteration as it
-from r3l_jax.config import PROPRIOCEPTION, tiny
+from r3l_jax.config import tiny
 
 SEEDS, H = 2, 3
 
@@ -353,23 +353,6 @@ def test_rewards_on_latents_and_a_classifier_trained_once_a_cycle(examples):
         iteration.cycle(state, it.GoalExamples({"pixels": pixels}, None))
     # A method with no VAE has no latent to read: its classifier keeps the pixels.
     assert not small_config("vice", reward_obs="latent").rewards_read_latent
-
-
-def test_rnd_without_proprioception_reads_only_what_the_camera_shows():
-    latent_dim = tiny(it.default_learner("valve")).vae.latent_dim
-    latent = it.learner_config(small_config("r3l", reward_obs="latent", rnd_reads_proprioception=False), 0)
-    assert latent.rnd_obs.vector_dims == (("latent", latent_dim),) and latent.rnd_obs.image_key is None
-    assert latent.vice_obs == latent.rnd_obs and latent.sac_obs.vector_dims[1:] == PROPRIOCEPTION
-    pixels = it.learner_config(small_config("r3l_no_vae", rnd_reads_proprioception=False), 0).rnd_obs
-    assert (pixels.image_key, pixels.vector_dims) == ("pixels", ())
-    authors = it.learner_config(small_config("r3l", reward_obs="latent"), 0).rnd_obs
-    assert authors.vector_dims == (("latent", latent_dim),) + PROPRIOCEPTION
-    # Its first layer then takes the latent alone.
-    networks = rnd.make_networks(latent)
-    kernel = rnd.init(networks, latent, jax.random.key(0)).predictor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
-    assert kernel.shape[0] == latent_dim
-    with pytest.raises(ValueError, match="rnd_reads_proprioception=False needs a method that observes pixels"):
-        small_config("r3l_state", rnd_reads_proprioception=False)
 
 
 def test_a_free_object_run_logs_where_the_object_is(examples):
