@@ -93,11 +93,6 @@ class ObsSpec:
 PROPRIOCEPTION = (("claw_qpos", 9), ("last_action", 9))
 
 
-def without_proprioception(obs: ObsSpec) -> ObsSpec:
-    """`obs` less the claw's joint angles and last action: what the camera (or its latent) shows."""
-    return dataclasses.replace(obs, vector_dims=tuple(d for d in obs.vector_dims if d not in PROPRIOCEPTION))
-
-
 def pixel_obs_spec(image_size: int = 32) -> ObsSpec:
     """Pixels plus proprioception: what every pixel method of the paper observes."""
     return ObsSpec("pixels", (image_size, image_size, 3), PROPRIOCEPTION)

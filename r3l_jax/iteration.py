@@ -56,13 +56,7 @@ import envs
 from envs.env import reset_fingers
 from r3l_jax import counters, methods, sac, sharding, vae, vice
 from r3l_jax import train_state as ts
-from r3l_jax.config import (
-    Config,
-    latent_obs_spec,
-    pixel_obs_spec,
-    state_obs_spec,
-    without_proprioception,
-)
+from r3l_jax.config import Config, ObsSpec, latent_obs_spec, pixel_obs_spec, state_obs_spec
 from r3l_jax.policies import PolicySpec, policy_specs
 from r3l_jax.replay import Replay, ReplayState, make_replay
 
@@ -175,7 +169,9 @@ def learner_config(config: IterationConfig, state_dim: int) -> Config:
     obs = pixel_obs_spec(config.image_size) if method.observation == "pixels" else state_obs_spec(state_dim)
     latent = latent_obs_spec(learner.vae.latent_dim)
     sac_obs = latent if method.encoder == "vae" else None
-    rnd_obs, vice_obs = (latent, without_proprioception(latent)) if config.rewards_read_latent else (None, None)
+    rnd_obs, vice_obs = (
+        (latent, ObsSpec(None, (0, 0, 0), latent.vector_dims[:1])) if config.rewards_read_latent else (None, None)
+    )
     return dataclasses.replace(
         learner,
         obs=obs,
